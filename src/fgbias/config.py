@@ -1,0 +1,394 @@
+"""Configuration: one TOML file in, a fully resolved copy out.
+
+A *case* (one row of the paper's Table 1) has a ``[simulation]`` part, read by
+:mod:`fgbias.sky`, and a ``[model]`` part, read by :mod:`fgbias.separation`.  The embedded cases
+live in ``fgbias/data/cases/*.toml``; a user case is a TOML file of the same form, and any key
+left out takes the default documented next to it below.  Unknown keys are errors (a typo must
+not silently fall back to a default).  Every run writes ``config.resolved.toml``: the case with
+every default filled in, which loads back to the same configuration.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from functools import lru_cache
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Literal
+
+import tomli_w
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from fgbias.errors import ConfigError
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def _check_nside(value: int, lo: int = 1, hi: int = 64, what: str = "nside") -> int:
+    if value < lo or value > hi or value & (value - 1):
+        raise ValueError(f"{what} must be a power of two from {lo} to {hi}, got {value}")
+    return value
+
+
+# --------------------------------------------------------------------------- simulation
+
+
+class CMBSim(_Strict):
+    enabled: bool = Field(True, description="include the CMB")
+    tau: float = Field(0.1, description="optical depth of the simulated CMB (must be on the shipped tau grid)")
+
+
+class TemplateSim(_Strict):
+    """Where the foreground amplitude templates come from."""
+
+    kind: Literal["real", "gaussian"] = Field(
+        "real",
+        description="'real': the shipped templates derived from PySM 2 real-sky maps; 'gaussian': "
+        "Gaussian random fields with power-law spectra and latitude modulation (ensembles over "
+        "foreground realizations)",
+    )
+    # Gaussian-random-field options (kind = 'gaussian'): C_ell ∝ (ell/80)^slope for ell >= 2,
+    # amplitude profile exp(-|sin b| / scale) + floor, rms of P matched to the real template.
+    ell_slope_sync: float = Field(-3.0, description="GRF EE=BB slope of synchrotron (C_ell ∝ ell^slope)")
+    ell_slope_dust: float = Field(-2.4, description="GRF EE=BB slope of dust")
+    latitude_scale: float = Field(0.3, description="GRF latitude modulation scale in |sin b|")
+    latitude_floor: float = Field(0.1, description="GRF modulation floor at the poles")
+
+
+class SynchrotronSim(_Strict):
+    enabled: bool = True
+    model: Literal["power_law", "curved_power_law"] = "power_law"
+    beta: float | Literal["model4"] = Field(
+        -3.0, description="uniform index, or 'model4': the Miville-Deschenes et al. (2008) model-4 map"
+    )
+    curvature: float = Field(0.0, description="C in (nu/nu0)^(beta + C ln(nu/nu0)); test C: -0.3")
+    nu0_ghz: float = Field(23.0, description="template frequency (WMAP K band)")
+    template_fits: str | None = Field(None, description="user Q/U template FITS at nu0 (uK_RJ unless its header says)")
+
+
+class DustSim(_Strict):
+    enabled: bool = True
+    model: Literal["power_law", "mbb", "two_component"] = "power_law"
+    beta: float = Field(1.5, description="emissivity index (power_law, mbb)")
+    temperature_k: float = Field(19.6, description="temperature of the one-component mbb [K]")
+    nu0_ghz: float = Field(353.0, description="template frequency")
+    polarization: Literal["fraction", "template"] = Field(
+        "fraction",
+        description="'fraction': P = pol_fraction * I_dust along the real dust angles (the paper's "
+        "construction, 12% intrinsic x geometric depolarization = ~4% observed); 'template': the "
+        "real Planck 353 GHz Q/U amplitude",
+    )
+    pol_fraction: float = Field(0.04, description="observed dust polarization fraction (paper: ~4%)")
+    # two-component (FDS 1999 model 7) parameters
+    t2_k: float = 16.4
+    alpha1: float = 1.5
+    alpha2: float = 2.6
+    f1: float = 0.0309
+    q1_over_q2: float = 11.2
+    template_fits: str | None = Field(None, description="user I/Q/U or Q/U template FITS at nu0")
+
+    @field_validator("pol_fraction")
+    @classmethod
+    def _frac(cls, v: float) -> float:
+        if not 0.0 <= v <= 1.0:
+            raise ValueError(f"pol_fraction must be in [0, 1], got {v}")
+        return v
+
+
+class FreeFreeSim(_Strict):
+    enabled: bool = False
+    beta: float = Field(-2.14, description="power-law index in antenna temperature")
+    nu0_ghz: float = 30.0
+    pol_fraction: float = Field(0.01, description="polarized along the dust angles (paper: 1%)")
+
+
+class SpinningDustSim(_Strict):
+    enabled: bool = False
+    nu_peak_ghz: float = Field(30.0, description="peak frequency of the SpDust2 CNM emissivity")
+    nu0_ghz: float = 30.0
+    pol_fraction: float = Field(0.01, description="polarized along the dust angles (paper: 1%)")
+
+
+class MaskSim(_Strict):
+    kind: Literal["p06like", "none", "fits"] = Field(
+        "p06like", description="P06-like Galactic mask from the smoothed polarized foreground intensity"
+    )
+    fsky: float = Field(0.74, description="sky fraction kept by the p06like mask (P06 removes 26%)")
+    smoothing_deg: float = Field(10.0, description="FWHM of the smoothing of the foreground intensity [deg]")
+    path: str | None = Field(None, description="user mask FITS (kind = 'fits'; 1 = keep)")
+
+    @field_validator("fsky")
+    @classmethod
+    def _fsky(cls, v: float) -> float:
+        if not 0.0 < v <= 1.0:
+            raise ValueError(f"fsky must be in (0, 1], got {v}")
+        return v
+
+
+class SimulationConfig(_Strict):
+    nside: int = Field(16, description="HEALPix Nside of every map (power of two, 4-64)")
+    instrument: list[str] = Field(["planck"], description="presets or TOML files, concatenated")
+    noise: bool = True
+    cmb: CMBSim = CMBSim()
+    templates: TemplateSim = TemplateSim()
+    synchrotron: SynchrotronSim = SynchrotronSim()
+    dust: DustSim = DustSim()
+    freefree: FreeFreeSim = FreeFreeSim()
+    spinning_dust: SpinningDustSim = SpinningDustSim()
+    mask: MaskSim = MaskSim()
+
+    @field_validator("nside")
+    @classmethod
+    def _nside(cls, v: int) -> int:
+        return _check_nside(v, 4, 64)
+
+
+# --------------------------------------------------------------------------- model
+
+
+class Prior(_Strict):
+    """Gaussian prior with hard bounds on a spectral parameter.
+
+    ``bounds`` default to ``mean +- 5 sigma``: wide enough that they never cut the Gaussian
+    prior's mass noticeably (5.7e-7), narrow enough to give the grid a finite support.
+    """
+
+    mean: float
+    sigma: float
+    bounds: tuple[float, float] | None = None
+
+    @field_validator("sigma")
+    @classmethod
+    def _sigma(cls, v: float) -> float:
+        if not (v > 0 and math.isfinite(v)):
+            raise ValueError(f"prior sigma must be positive, got {v}")
+        return v
+
+    @model_validator(mode="after")
+    def _bounds(self) -> "Prior":
+        if self.bounds is not None:
+            lo, hi = self.bounds
+            if not lo < hi:
+                raise ValueError(f"prior bounds must be increasing, got {list(self.bounds)}")
+            if not lo <= self.mean <= hi:
+                raise ValueError(f"prior bounds {list(self.bounds)} exclude the prior mean {self.mean}")
+        return self
+
+    @property
+    def support(self) -> tuple[float, float]:
+        if self.bounds is not None:
+            return self.bounds
+        return (self.mean - 5.0 * self.sigma, self.mean + 5.0 * self.sigma)
+
+
+#: A spectral parameter: a float (fixed) or a Gaussian prior (free).
+Param = Annotated[float | Prior, Field(union_mode="left_to_right")]
+
+
+class SynchrotronModel(_Strict):
+    sed: Literal["power_law", "curved_power_law"] = "power_law"
+    nu0_ghz: float = Field(30.0, description="pivot: the paper pivots synchrotron at 30 GHz")
+    beta: Param = Prior(mean=-3.0, sigma=0.3)
+    curvature: Param = 0.0
+
+
+class DustModel(_Strict):
+    sed: Literal["power_law", "mbb"] = "power_law"
+    nu0_ghz: float = Field(353.0, description="pivot: the paper pivots dust at 353 GHz")
+    beta: Param = Prior(mean=1.5, sigma=0.5)
+    temperature_k: Param = Field(16.4, description="mbb temperature; test B fixes it to T2 = 16.4 K")
+
+
+class FreeFreeModel(_Strict):
+    sed: Literal["power_law"] = "power_law"
+    nu0_ghz: float = 30.0
+    beta: Param = -2.14
+
+
+class SpinningDustModel(_Strict):
+    sed: Literal["spdust2"] = "spdust2"
+    nu0_ghz: float = 30.0
+    nu_peak_ghz: Param = 30.0
+
+
+class ModelConfig(_Strict):
+    """The parametric model of the separation (paper eq. 3): CMB + the components listed."""
+
+    synchrotron: SynchrotronModel | None = SynchrotronModel()
+    dust: DustModel | None = DustModel()
+    freefree: FreeFreeModel | None = None
+    spinning_dust: SpinningDustModel | None = None
+    channels: list[str] | None = Field(None, description="subset of the data's channels (default: all)")
+    qu_common: bool = Field(False, description="one set of indices for Q and U (tests F2, G2); paper default: independent")
+    nside_beta: int | None = Field(None, description="Nside of the spectral-parameter patches (default: the map Nside)")
+
+    @field_validator("nside_beta")
+    @classmethod
+    def _nside_beta(cls, v: int | None) -> int | None:
+        return None if v is None else _check_nside(v, 1, 64, "nside_beta")
+
+    def components(self) -> list[tuple[str, BaseModel]]:
+        """Foreground components in model order (the CMB is always first and implicit)."""
+        out = []
+        for name in ("synchrotron", "dust", "freefree", "spinning_dust"):
+            comp = getattr(self, name)
+            if comp is not None:
+                out.append((name, comp))
+        return out
+
+
+# --------------------------------------------------------------------------- case
+
+
+class PaperValues(_Strict):
+    """The paper's Table 2 entries for a case (None where the paper gives none)."""
+
+    r0_upper95: float | None = None
+    r0_mean: float | None = None
+    r0_sigma: float | None = None
+    r01_mean: float | None = None
+    r01_sigma: float | None = None
+    r_bias_sigma: str | None = None
+    tau_mean: float | None = None
+    tau_sigma: float | None = None
+    tau_bias_sigma: str | None = None
+
+
+class CaseConfig(_Strict):
+    id: str
+    name: str
+    category: str = ""
+    description: str = ""
+    baseline: str | None = Field(None, description="id of the case this one's bias is measured against")
+    simulation: SimulationConfig = SimulationConfig()
+    model: ModelConfig = ModelConfig()
+    paper: PaperValues = PaperValues()
+
+    def summary(self) -> dict:
+        return {"id": self.id, "name": self.name, "simulation": describe_simulation(self.simulation),
+                "model": describe_model(self.model)}
+
+
+def _describe_param(p) -> str:
+    return f"{p.mean:g}±{p.sigma:g}" if isinstance(p, Prior) else f"{p:g} (fixed)"
+
+
+def describe_simulation(sim: SimulationConfig) -> str:
+    parts = []
+    s = sim.synchrotron
+    if s.enabled:
+        b = "model-4 map" if s.beta == "model4" else f"{s.beta:g}"
+        parts.append(f"sync {s.model.replace('_', '-')} beta={b}" + (f" C={s.curvature:g}" if s.model == "curved_power_law" else ""))
+    d = sim.dust
+    if d.enabled:
+        parts.append({"power_law": f"dust power-law beta={d.beta:g}", "mbb": f"dust mbb beta={d.beta:g} T={d.temperature_k:g}K",
+                      "two_component": "dust 2-component (FDS99 model 7)"}[d.model])
+    if sim.freefree.enabled:
+        parts.append(f"{100 * sim.freefree.pol_fraction:g}% pol free-free")
+    if sim.spinning_dust.enabled:
+        parts.append(f"{100 * sim.spinning_dust.pol_fraction:g}% pol spinning dust")
+    if sim.instrument != ["planck"]:
+        parts.append("channels: " + "+".join(sim.instrument))
+    return "; ".join(parts)
+
+
+def describe_model(model: ModelConfig) -> str:
+    parts = []
+    for name, comp in model.components():
+        if name == "synchrotron":
+            txt = f"sync {comp.sed.replace('_', '-')} beta={_describe_param(comp.beta)}"
+            if comp.sed == "curved_power_law":
+                txt += f" C={_describe_param(comp.curvature)}"
+        elif name == "dust":
+            txt = f"dust {comp.sed.replace('_', '-')} beta={_describe_param(comp.beta)}"
+            if comp.sed == "mbb":
+                txt += f" T={_describe_param(comp.temperature_k)}"
+        else:
+            txt = name.replace("_", "-")
+        parts.append(txt)
+    if model.qu_common:
+        parts.append("Q/U common indices")
+    if model.nside_beta is not None:
+        parts.append(f"indices at Nside {model.nside_beta}")
+    return "; ".join(parts)
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def _format_validation_error(exc: ValidationError, source: str) -> str:
+    err = exc.errors()[0]
+    loc = ".".join(str(p) for p in err["loc"] if not isinstance(p, int) or True)
+    if err["type"] == "extra_forbidden":
+        return f"unknown key {loc!r} in {source}"
+    msg = err["msg"].removeprefix("Value error, ")
+    inp = err.get("input")
+    shown = "" if isinstance(inp, dict) or msg.endswith(repr(inp)) or str(inp) in msg else f" (got {inp!r})"
+    return f"invalid {loc} in {source}: {msg}{shown}"
+
+
+def case_from_dict(data: dict, source: str = "case") -> CaseConfig:
+    try:
+        return CaseConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_format_validation_error(exc, source)) from None
+
+
+def load_toml(path: str | Path) -> dict:
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"config file not found: {p}")
+    try:
+        return tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"malformed TOML in {p}: {exc}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"config file is not UTF-8 text: {p}") from None
+
+
+@lru_cache(maxsize=1)
+def _embedded() -> dict[str, CaseConfig]:
+    cases = {}
+    for entry in sorted(resources.files("fgbias.data.cases").iterdir(), key=lambda e: e.name):
+        if entry.name.endswith(".toml"):
+            data = tomllib.loads(entry.read_text())
+            case = case_from_dict(data, f"embedded case {entry.name}")
+            cases[case.id] = case
+    return cases
+
+
+#: The paper's order of Table 1 / Table 2, then the variants of its discussion.
+CASE_ORDER = ["1", "2", "A", "B", "C", "D", "E", "F", "G", "H", "I", "F2", "G2", "F3"]
+
+
+def case_ids() -> list[str]:
+    cases = _embedded()
+    return [c for c in CASE_ORDER if c in cases] + sorted(set(cases) - set(CASE_ORDER))
+
+
+def get_case(case_id: str) -> CaseConfig:
+    """An embedded case by id (``'1'``, ``'A'``, ..., ``'F3'``), or a user case TOML file."""
+    cases = _embedded()
+    if case_id in cases:
+        return cases[case_id]
+    if str(case_id).endswith(".toml"):
+        return case_from_dict(load_toml(case_id), str(case_id))
+    raise ConfigError(f"unknown test id {case_id!r}: known ids are {', '.join(case_ids())}")
+
+
+def with_overrides(case: CaseConfig, **simulation: object) -> CaseConfig:
+    """A copy of ``case`` with simulation fields replaced (validated), e.g. ``nside=8``."""
+    data = case.model_dump()
+    data["simulation"].update({k: v for k, v in simulation.items() if v is not None})
+    return case_from_dict(data, f"case {case.id} with overrides")
+
+
+def dump_toml(case: CaseConfig, extra: dict | None = None) -> str:
+    """The fully resolved case as TOML (None values, which TOML cannot hold, are left out)."""
+    data = case.model_dump(mode="json", exclude_none=True)
+    if extra:
+        data = {"run": extra, **data}
+    return tomli_w.dumps(data)

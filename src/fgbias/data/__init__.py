@@ -1,0 +1,1 @@
+"""Package data: spectra, templates, presets and embedded test cases (see PROVENANCE.md)."""

@@ -1,0 +1,158 @@
+"""The data that flows from the separation to the likelihood: the CMB map and its covariance.
+
+The CMB vector is ``x = [Q_0 .. Q_{Np-1}, U_0 .. U_{Np-1}]`` (RING order, uK_CMB). Its
+posterior covariance has a structure fixed by the geometry of the spectral parameters, and
+``cmb_cov.h5`` stores it with that structure explicit:
+
+``diagonal``
+    Q and U indices independent and one set per pixel (the paper's default): every element of
+    x has its own independent posterior, so the covariance is diagonal.
+``pixel2x2``
+    Q and U share their indices in each pixel (tests F2, G2): a 2x2 block per pixel, coupling
+    ``Q_p`` and ``U_p``; stored as ``variance`` and ``qu_covariance``.
+``patch``
+    Indices shared by the pixels of a patch (Nside_beta < Nside): a dense block per patch (and
+    per Stokes parameter when Q and U are independent); stored as ``blocks/<k>/index`` (positions
+    in x) and ``blocks/<k>/matrix``.
+
+In every case the file has the dataset ``variance`` of shape (2, Np): the diagonal, for Q and U
+in map order. File attributes state ``unit = 'uK_CMB^2'``, ``ordering = 'RING'``,
+``vector_order = 'Q then U'``, ``polarization_convention = 'COSMO'``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import h5py
+import numpy as np
+
+from fgbias.errors import MapError
+from fgbias.io import nside_of_length, read_map, write_map
+from fgbias.units import MAP_UNIT, ORDERING, POLARIZATION_CONVENTION
+
+CovKind = Literal["diagonal", "pixel2x2", "patch"]
+
+
+@dataclass(frozen=True)
+class CMBCovariance:
+    """Posterior covariance of the CMB Q/U map, with its block structure.
+
+    Attributes
+    ----------
+    kind : {'diagonal', 'pixel2x2', 'patch'}
+    variance : ndarray, shape (2, npix)
+        Diagonal, uK_CMB^2.
+    qu_covariance : ndarray, shape (npix,), optional
+        ``Cov(Q_p, U_p)`` for kind 'pixel2x2'.
+    blocks : list of (index, matrix), optional
+        For kind 'patch': ``index`` (int array into the 2 Np vector) and the dense block.
+    """
+
+    kind: CovKind
+    variance: np.ndarray
+    qu_covariance: np.ndarray | None = None
+    blocks: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if self.variance.ndim != 2 or self.variance.shape[0] != 2:
+            raise MapError(f"covariance variance must have shape (2, npix), got {self.variance.shape}")
+        nside_of_length(self.variance.shape[1], "covariance")
+        if self.kind == "pixel2x2" and (self.qu_covariance is None or self.qu_covariance.shape != self.variance.shape[1:]):
+            raise MapError("a pixel2x2 covariance needs qu_covariance of shape (npix,)")
+        if self.kind == "patch" and not self.blocks:
+            raise MapError("a patch covariance needs its blocks")
+        if self.kind not in ("diagonal", "pixel2x2", "patch"):
+            raise MapError(f"unknown covariance kind {self.kind!r}")
+
+    @property
+    def npix(self) -> int:
+        return self.variance.shape[1]
+
+    def dense(self, pixels: np.ndarray | None = None) -> np.ndarray:
+        """The dense covariance of ``[Q(pixels), U(pixels)]`` (all pixels by default), uK_CMB^2."""
+        npix = self.npix
+        pix = np.arange(npix) if pixels is None else np.asarray(pixels)
+        sel = np.concatenate([pix, pix + npix])  # positions in the full 2 Np vector
+        n = sel.size
+        if self.kind == "patch":
+            pos = np.full(2 * npix, -1)
+            pos[sel] = np.arange(n)
+            out = np.zeros((n, n))
+            for index, mat in self.blocks:
+                p = pos[index]
+                keep = p >= 0
+                out[np.ix_(p[keep], p[keep])] = mat[np.ix_(keep, keep)]
+            return out
+        out = np.diag(self.variance[:, pix].reshape(-1))
+        if self.kind == "pixel2x2":
+            k = pix.size
+            c = self.qu_covariance[pix]
+            out[np.arange(k), np.arange(k) + k] = c
+            out[np.arange(k) + k, np.arange(k)] = c
+        return out
+
+
+@dataclass(frozen=True)
+class CMBProduct:
+    """The separation's CMB: posterior mean map (2, npix) in uK_CMB and its covariance."""
+
+    mean: np.ndarray
+    covariance: CMBCovariance
+    mask: np.ndarray | None = None
+
+    @property
+    def nside(self) -> int:
+        return nside_of_length(self.mean.shape[-1])
+
+
+def write_covariance(path: str | Path, cov: CMBCovariance, attrs: dict | None = None) -> None:
+    with h5py.File(path, "w") as h5:
+        h5.attrs.update({
+            "kind": cov.kind, "unit": "uK_CMB^2", "ordering": ORDERING, "nside": nside_of_length(cov.npix),
+            "vector_order": "Q then U: index p is Q of pixel p, index Np + p is U of pixel p",
+            "polarization_convention": POLARIZATION_CONVENTION,
+        })
+        h5.attrs.update(attrs or {})
+        h5.create_dataset("variance", data=cov.variance)
+        if cov.kind == "pixel2x2":
+            h5.create_dataset("qu_covariance", data=cov.qu_covariance)
+        if cov.kind == "patch":
+            grp = h5.create_group("blocks")
+            grp.attrs["count"] = len(cov.blocks)
+            for k, (index, mat) in enumerate(cov.blocks):
+                g = grp.create_group(f"{k:06d}")
+                g.create_dataset("index", data=np.asarray(index, dtype=np.int64))
+                g.create_dataset("matrix", data=mat)
+
+
+def read_covariance(path: str | Path) -> CMBCovariance:
+    p = Path(path)
+    if not p.is_file():
+        raise MapError(f"covariance file not found: {p}")
+    try:
+        with h5py.File(p, "r") as h5:
+            kind = str(h5.attrs.get("kind", "diagonal"))
+            unit = str(h5.attrs.get("unit", ""))
+            if unit and unit != "uK_CMB^2":
+                raise MapError(f"covariance {p} has unit {unit!r}; expected uK_CMB^2")
+            variance = np.asarray(h5["variance"])
+            qu = np.asarray(h5["qu_covariance"]) if "qu_covariance" in h5 else None
+            blocks = []
+            if "blocks" in h5:
+                for name in sorted(h5["blocks"]):
+                    g = h5["blocks"][name]
+                    blocks.append((np.asarray(g["index"]), np.asarray(g["matrix"])))
+    except (OSError, KeyError) as exc:
+        raise MapError(f"cannot read covariance {p}: {exc}") from None
+    return CMBCovariance(kind=kind, variance=variance, qu_covariance=qu, blocks=blocks)
+
+
+def write_cmb_mean(path: str | Path, mean: np.ndarray) -> None:
+    write_map(path, mean, unit=MAP_UNIT, extra={"CONTENT": "CMB posterior mean"})
+
+
+def read_cmb_mean(path: str | Path) -> np.ndarray:
+    return read_map(path, fields=(0, 1), to_unit=MAP_UNIT).maps

@@ -1,0 +1,1 @@
+"""The sky: CMB, foreground templates and emission models, masks, and the simulator."""

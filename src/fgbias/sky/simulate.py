@@ -1,0 +1,173 @@
+"""Simulated multi-frequency Q/U skies (paper section 3, Table 1).
+
+``d_nu = f_nu^-1 [sum_k s_k(nu)] + CMB + n_nu`` in uK_CMB: the foregrounds are computed in
+uK_RJ by the models of :mod:`fgbias.sky.foregrounds` and converted with
+:func:`fgbias.units.rj_to_cmb`; the CMB is drawn by :mod:`fgbias.sky.cmb`; the noise is white,
+N(0, sigma^2) per pixel in Q and U, sigma from :class:`fgbias.instrument.Channel`.
+
+Randomness: the CMB and noise streams are keyed by (seed, realization) and the channel name,
+never by the case, so every case of a given seed sees the same CMB and noise
+(:mod:`fgbias.seeds`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fgbias.atomic import atomic_directory
+from fgbias.config import CaseConfig, dump_toml, with_overrides
+from fgbias.errors import ConfigError
+from fgbias.instrument import Instrument, combine
+from fgbias.io import provenance, write_json, write_map
+from fgbias.observation import Observation, noise_table
+from fgbias.seeds import stream
+from fgbias.sky.cmb import cmb_realization
+from fgbias.sky.foregrounds import build_foregrounds
+from fgbias.sky.mask import make_mask
+from fgbias.sky.templates import gaussian_templates, real_templates
+from fgbias.spectra import lmax_for_nside
+from fgbias.units import DIMENSIONLESS, MAP_UNIT, rj_to_cmb
+
+
+@dataclass(frozen=True)
+class SimulatedSky:
+    """A simulated observation and its truth.
+
+    Attributes
+    ----------
+    case : CaseConfig
+        The resolved case (its ``simulation.nside`` is the Nside used).
+    r, seed, realization : the CMB tensor-to-scalar ratio and the random stream.
+    observation : Observation
+        Data maps (n_chan, 2, npix) in uK_CMB with their noise sigma and the mask.
+    cmb : ndarray (2, npix)
+        The CMB Q/U in uK_CMB.
+    components : dict of str -> ndarray (n_chan, 2, npix)
+        Each foreground at each channel, in uK_CMB.
+    noise : ndarray (n_chan, 2, npix)
+        The noise realization in uK_CMB.
+    """
+
+    case: CaseConfig
+    r: float
+    seed: int
+    realization: int
+    observation: Observation
+    cmb: np.ndarray
+    components: dict[str, np.ndarray]
+    noise: np.ndarray
+
+    @property
+    def nside(self) -> int:
+        return self.observation.nside
+
+    @property
+    def mask(self) -> np.ndarray:
+        return self.observation.mask
+
+    @property
+    def total(self) -> np.ndarray:
+        """The noiseless sky (n_chan, 2, npix) in uK_CMB: CMB plus every foreground."""
+        out = np.broadcast_to(self.cmb, self.observation.maps.shape).copy()
+        for comp in self.components.values():
+            out += comp
+        return out
+
+
+def resolve_case(case: CaseConfig, nside: int | None = None) -> CaseConfig:
+    return case if nside is None else with_overrides(case, nside=nside)
+
+
+def simulate(case: CaseConfig, r: float, seed: int, nside: int | None = None, realization: int = 0) -> SimulatedSky:
+    """Simulate the sky of ``case`` for tensor-to-scalar ratio ``r``.
+
+    Parameters
+    ----------
+    case : CaseConfig
+        Its ``simulation`` part is used.
+    r : float
+        Tensor-to-scalar ratio of the CMB (>= 0).
+    seed : int
+        Seed of the random streams (>= 0).
+    nside : int, optional
+        Override of ``case.simulation.nside``.
+    realization : int
+        Index of the realization within an ensemble.
+    """
+    if not (r >= 0 and np.isfinite(r)):
+        raise ConfigError(f"r must be a non-negative number, got {r}")
+    if seed < 0:
+        raise ConfigError(f"seed must be non-negative, got {seed}")
+    case = resolve_case(case, nside)
+    sim = case.simulation
+    nside = sim.nside
+    npix = 12 * nside**2
+    instrument: Instrument = combine(sim.instrument)
+
+    if sim.templates.kind == "real":
+        templates = real_templates(nside)
+    else:
+        t = sim.templates
+        templates = gaussian_templates(nside, seed, realization, t.ell_slope_sync, t.ell_slope_dust,
+                                       t.latitude_scale, t.latitude_floor)
+    models = build_foregrounds(sim, templates, nside)
+
+    cmb = (cmb_realization(nside, r, seed, realization, tau=sim.cmb.tau, lmax=lmax_for_nside(nside))
+           if sim.cmb.enabled else np.zeros((2, npix)))
+    freqs = np.array(instrument.freqs_ghz)
+    to_cmb = rj_to_cmb(freqs)
+    components = {m.name: np.stack([m.get_emission(nu) * k for nu, k in zip(freqs, to_cmb)]) for m in models}
+
+    sigma = np.stack([np.full((2, npix), ch.sigma_pix(nside)) for ch in instrument.channels])
+    if sim.noise:
+        noise = np.stack([stream(seed, "noise", realization, ch.name).standard_normal((2, npix))
+                          for ch in instrument.channels]) * sigma
+    else:
+        noise = np.zeros_like(sigma)
+    maps = cmb[None] + noise
+    for comp in components.values():
+        maps = maps + comp
+    obs = Observation(channels=instrument.channels, maps=maps, sigma=sigma, mask=make_mask(sim.mask, nside),
+                      meta={"case": case.id, "r": r, "seed": seed, "realization": realization})
+    return SimulatedSky(case=case, r=float(r), seed=int(seed), realization=int(realization), observation=obs,
+                        cmb=cmb, components=components, noise=noise)
+
+
+def write_simulation(sky: SimulatedSky, out: str | Path, overwrite: bool = False) -> Path:
+    """Write a simulation folder atomically (see :mod:`fgbias.observation` for the layout).
+
+    Layout: ``maps/<channel>.fits``, ``truth/<channel>/<component>.fits`` and ``total.fits``
+    (noiseless sky), ``truth/cmb.fits``, ``mask.fits``, ``noise.json``,
+    ``config.resolved.toml`` and ``provenance.json``. Maps in uK_CMB.
+    """
+    out = Path(out)
+    obs = sky.observation
+    with atomic_directory(out, overwrite=overwrite) as tmp:
+        (tmp / "maps").mkdir()
+        truth = tmp / "truth"
+        truth.mkdir()
+        total = sky.total
+        for i, ch in enumerate(obs.channels):
+            write_map(tmp / "maps" / f"{ch.name}.fits", obs.maps[i], MAP_UNIT, freq_ghz=ch.freq_ghz,
+                      extra={"CHANNEL": ch.name, "CONTENT": "simulated data"})
+            cdir = truth / ch.name
+            cdir.mkdir()
+            write_map(cdir / "cmb.fits", sky.cmb, MAP_UNIT, freq_ghz=ch.freq_ghz, extra={"CONTENT": "cmb"})
+            for name, comp in sky.components.items():
+                write_map(cdir / f"{name}.fits", comp[i], MAP_UNIT, freq_ghz=ch.freq_ghz, extra={"CONTENT": name})
+            write_map(cdir / "total.fits", total[i], MAP_UNIT, freq_ghz=ch.freq_ghz,
+                      extra={"CONTENT": "noiseless sky"})
+        write_map(truth / "cmb.fits", sky.cmb, MAP_UNIT, extra={"CONTENT": "cmb"})
+        write_map(tmp / "mask.fits", obs.mask.astype(float)[None], DIMENSIONLESS, names=("MASK",),
+                  extra={"CONTENT": "mask, 1 = keep", "FSKY": float(obs.mask.mean())})
+        write_json(tmp / "noise.json", noise_table(obs.channels, obs.sigma))
+        run = {"r": sky.r, "seed": sky.seed, "realization": sky.realization}
+        (tmp / "config.resolved.toml").write_text(dump_toml(sky.case, extra=run))
+        write_json(tmp / "provenance.json", provenance(
+            seeds={"seed": sky.seed, "realization": sky.realization,
+                   "streams": "SeedSequence(seed, spawn_key=(stream, realization, crc32(channel)))"},
+            case=sky.case.id, r=sky.r, nside=sky.nside))
+    return out
