@@ -1,0 +1,343 @@
+"""The paper's study end to end: every case of Table 1 for r = 0 and 0.1, as a task graph.
+
+For each realization k, input r and case c the graph holds four tasks: simulate (keyed by the
+simulation part of c only, so cases on the same sky share it), separate (c's model), and the r
+and tau likelihoods. Results live in ``DIR/cache/<key>`` (:mod:`fgbias.study.cache`); a second
+run, or a run resumed after a kill, computes only what is missing. The table, figures and report
+are then made from the cached results.
+
+Definitions (the paper's, section 4 and Table 2):
+
+* bias in sigma = (mean_test - mean_baseline) / sigma_test, the baseline being test 1 for A-E,
+  H, I and test 2 for F, G and their variants, evaluated on the same CMB and noise realization;
+* for input r = 0 the 95% upper limit is reported, and mean +- sigma where the posterior is
+  "detached" from zero; fgbias calls it detached when L(r=0) < exp(-1/2) L_max, i.e. zero lies
+  outside the 1-sigma likelihood interval (the paper quotes mean +- sigma for A at 0.02 +- 0.016,
+  about 1.2 sigma from zero, and upper limits otherwise);
+* with ``--realizations N`` every number is averaged over the N realizations and the bias gets
+  its standard error, which separates the bias of the mismatch from realization scatter (the
+  paper used one realization).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fgbias.config import CASE_ORDER, CaseConfig, get_case, with_overrides
+from fgbias.errors import ConfigError
+from fgbias.study.tasks import Task, canonical_json
+
+logger = logging.getLogger("fgbias.study")
+
+R_INPUTS = (0.0, 0.1)
+TAU_INPUT = 0.1
+STUDY_FORMAT = "fgbias-paper-study/1"
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """Everything a study's results depend on (its fingerprint guards the output folder)."""
+
+    cases: tuple[str, ...] = tuple(CASE_ORDER)
+    r_inputs: tuple[float, ...] = R_INPUTS
+    tau: float = TAU_INPUT
+    seed: int = 2012
+    realizations: int = 1
+    nside: int = 16
+    sampler: str = "exact"
+    samples: int = 200
+    separation_options: dict = field(default_factory=dict)
+    quick: bool = False
+
+    def as_dict(self) -> dict:
+        return {"format": STUDY_FORMAT, "cases": list(self.cases), "r_inputs": list(self.r_inputs), "tau": self.tau,
+                "seed": self.seed, "realizations": self.realizations, "nside": self.nside, "sampler": self.sampler,
+                "samples": self.samples, "separation_options": self.separation_options, "quick": self.quick}
+
+    @property
+    def fingerprint(self) -> str:
+        d = self.as_dict()
+        d.pop("realizations")  # more realizations extend a study, they do not change it
+        return hashlib.sha256(canonical_json(d).encode()).hexdigest()[:16]
+
+
+def quick_config(**kw) -> StudyConfig:
+    """The reduced run of ``--quick``: Nside 8 (every case, both r), for CI and a first look."""
+    base = dict(nside=8, samples=100, quick=True)
+    base.update(kw)
+    return StudyConfig(**base)
+
+
+def resolve_cases(ids) -> list[CaseConfig]:
+    cases = [get_case(i) for i in ids]
+    for c in cases:
+        if c.baseline is not None and c.baseline not in ids:
+            raise ConfigError(f"case {c.id} needs its baseline case {c.baseline}, which is not in the study")
+    return cases
+
+
+@dataclass(frozen=True)
+class CellTasks:
+    """The tasks of one (case, r, realization) cell."""
+
+    case: str
+    r: float
+    realization: int
+    simulate: Task
+    separate: Task
+    like_r: Task
+    like_tau: Task
+
+
+def build_tasks(cfg: StudyConfig) -> tuple[list[Task], list[CellTasks]]:
+    """The task graph of a study (deduplicated: shared simulations appear once)."""
+    from fgbias.study import stages
+
+    cases = resolve_cases(cfg.cases)
+    tasks: dict[str, Task] = {}
+    cells = []
+    for k in range(cfg.realizations):
+        for r in cfg.r_inputs:
+            for case in cases:
+                case_n = with_overrides(case, nside=cfg.nside)
+                sim = Task(
+                    name=f"simulate/r={r:g}/real={k}/sky={case.id}",
+                    func="fgbias.study.stages:simulate_task",
+                    params={"simulation": case_n.simulation.model_dump(mode="json"), "r": r, "seed": cfg.seed,
+                            "realization": k},
+                    code_deps=stages.SIM_CODE,
+                )
+                sep = Task(
+                    name=f"separate/case={case.id}/r={r:g}/real={k}",
+                    func="fgbias.study.stages:separate_task",
+                    params={"model": case_n.model.model_dump(mode="json"), "sampler": cfg.sampler,
+                            "samples": cfg.samples, "seed": cfg.seed + 1000 * k, "options": cfg.separation_options},
+                    deps=(sim.key,), code_deps=stages.SEP_CODE,
+                )
+                lr = Task(name=f"likelihood_r/case={case.id}/r={r:g}/real={k}", func="fgbias.study.stages:likelihood_task",
+                          params={"param": "r", "tau": cfg.tau}, deps=(sep.key,), code_deps=stages.LIKE_CODE)
+                lt = Task(name=f"likelihood_tau/case={case.id}/r={r:g}/real={k}", func="fgbias.study.stages:likelihood_task",
+                          params={"param": "tau", "r": r}, deps=(sep.key,), code_deps=stages.LIKE_CODE)
+                for t in (sim, sep, lr, lt):
+                    tasks.setdefault(t.key, t)
+                cells.append(CellTasks(case.id, r, k, sim, sep, lr, lt))
+    return list(tasks.values()), cells
+
+
+# --------------------------------------------------------------------------- aggregation
+
+
+def _detached(curve: dict[str, np.ndarray]) -> bool:
+    x, lnl = curve["r"], curve["lnL"]
+    ok = x >= 0
+    lnl = lnl[ok]
+    return bool(lnl[0] < lnl.max() - 0.5)
+
+
+def _fmt_paper(case: CaseConfig, r: float) -> dict:
+    p = case.paper
+    if r == 0.0:
+        out = {"paper_r_mean": p.r0_mean, "paper_r_sigma": p.r0_sigma, "paper_r_upper95": p.r0_upper95,
+               "paper_r_bias_sigma": None}
+    else:
+        out = {"paper_r_mean": p.r01_mean, "paper_r_sigma": p.r01_sigma, "paper_r_upper95": None,
+               "paper_r_bias_sigma": p.r_bias_sigma}
+    # the paper's tau column is one per test (simulations with tau = 0.1); shown on both rows
+    out.update({"paper_tau_mean": p.tau_mean, "paper_tau_sigma": p.tau_sigma, "paper_tau_bias_sigma": p.tau_bias_sigma})
+    return out
+
+
+def aggregate(cfg: StudyConfig, cells: list[CellTasks], results: dict) -> list[dict]:
+    """One table row per (case, r): the paper's Table 2 with our numbers and the paper's."""
+    from fgbias.study.stages import read_curve
+
+    cases = {c.id: c for c in resolve_cases(cfg.cases)}
+    summ = {}
+    for cell in cells:
+        res_r, res_t = results[cell.like_r.key], results[cell.like_tau.key]
+        curve = read_curve(Path(res_r.path) / "r_grid.csv")
+        summ[(cell.case, cell.r, cell.realization)] = {"r": res_r.summary, "tau": res_t.summary,
+                                                       "detached": _detached(curve)}
+    rows = []
+    for r in cfg.r_inputs:
+        for cid in cfg.cases:
+            case = cases[cid]
+            per = [summ[(cid, r, k)] for k in range(cfg.realizations)]
+            base = case.baseline
+            rb, tb = [], []
+            if base is not None:
+                for k, s in enumerate(per):
+                    b = summ[(base, r, k)]
+                    rb.append((s["r"]["mean"] - b["r"]["mean"]) / s["r"]["sigma"])
+                    tb.append((s["tau"]["mean"] - b["tau"]["mean"]) / s["tau"]["sigma"])
+
+            def avg(key, sub):
+                return float(np.mean([s[sub][key] for s in per]))
+
+            def se(v):
+                return float(np.std(v, ddof=1) / np.sqrt(len(v))) if len(v) > 1 else None
+
+            row = {
+                "case": cid, "name": case.name, "category": case.category, "baseline": base, "r_input": r,
+                "r_mean": avg("mean", "r"), "r_sigma": avg("sigma", "r"), "r_upper95": avg("upper95", "r"),
+                "r_ml": avg("ml", "r") if "ml" in per[0]["r"] else None,
+                "r_detached": bool(np.mean([s["detached"] for s in per]) >= 0.5),
+                "r_bias_sigma": float(np.mean(rb)) if rb else None, "r_bias_sigma_se": se(rb),
+                "tau_mean": avg("mean", "tau"), "tau_sigma": avg("sigma", "tau"),
+                "tau_bias_sigma": float(np.mean(tb)) if tb else None, "tau_bias_sigma_se": se(tb),
+                "realizations": cfg.realizations,
+            }
+            row.update(_fmt_paper(case, r))
+            rows.append(row)
+    return rows
+
+
+def _fmt(v, nd=3):
+    return "" if v is None else f"{v:.{nd}f}"
+
+
+def _fmt_bias(v, se):
+    if v is None:
+        return "---"
+    return f"{v:+.1f}" + (f" ± {se:.1f}" if se is not None else "")
+
+
+def table_markdown(rows: list[dict]) -> str:
+    """The table laid out as the paper's Table 2, ours beside the paper's."""
+    by = {(r["case"], r["r_input"]): r for r in rows}
+    ids = list(dict.fromkeys(r["case"] for r in rows))
+    out = ["| Test | r (r=0): ours | paper | r (r=0.1): ours | paper | bias (σ): ours | paper "
+           "| τ (τ=0.1): ours | paper | bias (σ): ours | paper |",
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for cid in ids:
+        r0, r1 = by.get((cid, 0.0)), by.get((cid, 0.1))
+        ref = r1 or r0
+
+        def r0_txt(row, paper=False):
+            if row is None:
+                return ""
+            if paper:
+                if row["paper_r_mean"] is not None:
+                    return f"{row['paper_r_mean']:.3f} ± {row['paper_r_sigma']:.3f}"
+                return f"< {row['paper_r_upper95']:.2f}" if row["paper_r_upper95"] is not None else "—"
+            if row["r_detached"]:
+                return f"{row['r_mean']:.3f} ± {row['r_sigma']:.3f}"
+            return f"< {row['r_upper95']:.3f}"
+
+        r1_txt = f"{r1['r_mean']:.3f} ± {r1['r_sigma']:.3f}" if r1 else ""
+        r1_pap = f"{r1['paper_r_mean']:.3f} ± {r1['paper_r_sigma']:.3f}" if r1 and r1["paper_r_mean"] is not None else "—"
+        tau_txt = f"{ref['tau_mean']:.3f} ± {ref['tau_sigma']:.3f}"
+        tau_pap = f"{ref['paper_tau_mean']:.3f} ± {ref['paper_tau_sigma']:.3f}" if ref["paper_tau_mean"] is not None else "—"
+        out.append(
+            f"| ({cid}) {ref['name']} | {r0_txt(r0)} | {r0_txt(r0, True)} | {r1_txt} | {r1_pap} "
+            f"| {_fmt_bias(r1['r_bias_sigma'], r1['r_bias_sigma_se']) if r1 else ''} | {(r1 or {}).get('paper_r_bias_sigma') or '—'} "
+            f"| {tau_txt} | {tau_pap} | {_fmt_bias(ref['tau_bias_sigma'], ref['tau_bias_sigma_se'])} "
+            f"| {ref.get('paper_tau_bias_sigma') or '—'} |"
+        )
+    return "\n".join(out) + "\n"
+
+
+CSV_KEYS = ["case", "name", "r_input", "r_mean", "r_sigma", "r_upper95", "r_detached", "r_bias_sigma", "r_bias_sigma_se",
+            "tau_mean", "tau_sigma", "tau_bias_sigma", "tau_bias_sigma_se", "paper_r_mean", "paper_r_sigma",
+            "paper_r_upper95", "paper_r_bias_sigma", "paper_tau_mean", "paper_tau_sigma", "paper_tau_bias_sigma",
+            "realizations"]
+
+
+def table_csv(rows: list[dict]) -> str:
+    import csv
+    import io
+
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=CSV_KEYS, extrasaction="ignore", lineterminator="\n")
+    w.writeheader()
+    for row in rows:
+        w.writerow({k: ("" if row.get(k) is None else row.get(k)) for k in CSV_KEYS})
+    return buf.getvalue()
+
+
+# --------------------------------------------------------------------------- the run
+
+
+def check_output_folder(out: Path, cfg: StudyConfig) -> None:
+    """Refuse a folder that holds anything but this study (nothing already there is touched)."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise ConfigError(f"output path exists and is not a folder: {out}")
+    marker = out / "study.json"
+    if not marker.is_file():
+        if any(out.iterdir()):
+            raise ConfigError(f"output folder {out} is not empty and holds no fgbias study; choose another --out")
+        return
+    try:
+        prev = json.loads(marker.read_text())
+    except json.JSONDecodeError:
+        raise ConfigError(f"output folder {out} has an unreadable study.json; choose another --out") from None
+    if prev.get("fingerprint") != cfg.fingerprint:
+        raise ConfigError(
+            f"output folder {out} holds another study's results (fingerprint {prev.get('fingerprint')}, "
+            f"this study {cfg.fingerprint}); choose another --out"
+        )
+
+
+def link_case_folders(out: Path, cells: list[CellTasks], results: dict) -> None:
+    """``DIR/cases/<case>/r<r>_real<k>/{sim,separation,likelihood_r,likelihood_tau}`` -> cache entries."""
+    import os
+
+    for cell in cells:
+        d = out / "cases" / cell.case / f"r{cell.r:g}_real{cell.realization}"
+        d.mkdir(parents=True, exist_ok=True)
+        for name, task in (("simulation", cell.simulate), ("separation", cell.separate),
+                           ("likelihood_r", cell.like_r), ("likelihood_tau", cell.like_tau)):
+            link = d / name
+            target = os.path.relpath(results[task.key].path, d)
+            if link.is_symlink() or link.exists():
+                if link.is_symlink() and os.readlink(link) == target:
+                    continue
+                link.unlink()
+            os.symlink(target, link)
+
+
+def run_paper(out: Path, cfg: StudyConfig, executor: str = "local", workers: int | None = None,
+              scheduler: str | None = None, progress: bool = True) -> dict:
+    """Run (or resume) the study into ``out``; returns the table rows and timings."""
+    from fgbias.atomic import atomic_write_json, atomic_write_text
+    from fgbias.io import provenance
+    from fgbias.study.cache import ResultCache
+    from fgbias.study.executors import run_tasks, stage_timings
+    from fgbias.study.figures import make_figures
+    from fgbias.study.report import write_report
+
+    out = Path(out)
+    if cfg.realizations < 1:
+        raise ConfigError(f"--realizations must be at least 1, got {cfg.realizations}")
+    check_output_folder(out, cfg)
+    tasks, cells = build_tasks(cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "study.json", {"fingerprint": cfg.fingerprint, "config": cfg.as_dict()})
+    t0 = time.perf_counter()
+    results = run_tasks(tasks, ResultCache(out / "cache"), executor=executor, workers=workers, scheduler=scheduler,
+                        progress=progress)
+    t_tasks = time.perf_counter() - t0
+    rows = aggregate(cfg, cells, results)
+    atomic_write_json(out / "table.json", rows)
+    atomic_write_text(out / "table.md", table_markdown(rows))
+    atomic_write_text(out / "table.csv", table_csv(rows))
+    link_case_folders(out, cells, results)
+    t1 = time.perf_counter()
+    figures = make_figures(out, cfg, cells, results)
+    t_fig = time.perf_counter() - t1
+    stages = stage_timings(tasks, results)
+    timings = {"tasks_wall_s": t_tasks, "figures_wall_s": t_fig, "stages": stages,
+               "executor": executor, "workers": workers}
+    prov = provenance(study=cfg.as_dict(), fingerprint=cfg.fingerprint)
+    atomic_write_json(out / "provenance.json", {**prov, "timings": timings})
+    write_report(out, rows, figures, prov, timings)
+    return {"rows": rows, "timings": timings, "figures": figures}

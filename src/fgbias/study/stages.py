@@ -1,0 +1,83 @@
+"""The task functions of the study: simulate, separate, likelihood (r or tau).
+
+Each is a pure function of its parameters and its input folders (the contract of
+:mod:`fgbias.study.tasks`), so its result can be cached under the hash of its inputs and
+computed by any executor with identical results. The simulation task's parameters hold only the
+*simulation* part of a case, so cases that share a sky (1, H, I; 2, F, G, F2, G2) share one
+simulation task, as the paper holds the sky fixed and varies the model.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+#: modules whose source enters the task keys (editing the physics invalidates the cache)
+SIM_CODE = ("fgbias.sky", "fgbias.sed", "fgbias.units", "fgbias.instrument", "fgbias.spectra", "fgbias.seeds",
+            "fgbias.config", "fgbias.io", "fgbias.observation")
+SEP_CODE = ("fgbias.separation", "fgbias.sed", "fgbias.units", "fgbias.config", "fgbias.products", "fgbias.observation")
+LIKE_CODE = ("fgbias.likelihood", "fgbias.spectra", "fgbias.products")
+
+
+def _only(inputs: dict[str, Path]) -> Path:
+    (path,) = inputs.values()
+    return Path(path)
+
+
+def simulate_task(params: dict, inputs: dict[str, Path], workdir: Path) -> dict:
+    """Simulate one sky: params ``simulation`` (a SimulationConfig dump), ``r``, ``seed``, ``realization``."""
+    from fgbias.config import CaseConfig, SimulationConfig
+    from fgbias.sky.simulate import simulate, write_simulation
+
+    sim = SimulationConfig.model_validate(params["simulation"])
+    case = CaseConfig(id=params.get("label", "study"), name="simulation shared by the study's cases", simulation=sim)
+    sky = simulate(case, r=params["r"], seed=params["seed"], realization=params["realization"])
+    write_simulation(sky, Path(workdir) / "sim")
+    return {"nside": sky.nside, "fsky": float(sky.mask.mean()), "channels": sky.observation.names}
+
+
+def separate_task(params: dict, inputs: dict[str, Path], workdir: Path) -> dict:
+    """Separate one simulated sky: params ``model`` (a ModelConfig dump), ``sampler``, ``samples``, ``seed``."""
+    from fgbias.config import ModelConfig
+    from fgbias.observation import read_observation
+    from fgbias.separation import separate, write_separation
+
+    obs = read_observation(_only(inputs) / "sim")
+    model = ModelConfig.model_validate(params["model"])
+    result = separate(obs, model, sampler=params["sampler"], n_samples=params["samples"], seed=params["seed"],
+                      **params.get("options", {}))
+    write_separation(result, Path(workdir) / "separation")
+    summary = json.loads((Path(workdir) / "separation" / "separation.json").read_text())
+    return {"timings": summary.get("timings", {}), "sampler": params["sampler"]}
+
+
+def write_curve(path: Path, names: list[str], columns: list[np.ndarray]) -> None:
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(names)
+        for row in zip(*columns):
+            w.writerow([repr(float(v)) for v in row])
+
+
+def read_curve(path: Path) -> dict[str, np.ndarray]:
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    head, body = rows[0], np.array(rows[1:], dtype=float)
+    return {h: body[:, i] for i, h in enumerate(head)}
+
+
+def likelihood_task(params: dict, inputs: dict[str, Path], workdir: Path) -> dict:
+    """The 1-D likelihood of ``param`` ('r' at fixed ``tau``, or 'tau' at fixed ``r``)."""
+    from fgbias.likelihood import likelihood_from_separation, write_likelihood
+
+    sepdir = _only(inputs) / "separation"
+    like = likelihood_from_separation(sepdir, lmax=params.get("lmax"))
+    if params["param"] == "r":
+        curve = like.r_curve(r_grid=params.get("grid"), tau=params["tau"])
+    else:
+        curve = like.tau_curve(tau_grid=params.get("grid"), r=params["r"])
+    write_likelihood(curve, Path(workdir), params["param"])
+    return curve.summary()
