@@ -120,8 +120,10 @@ _register_optional()
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point: run the app, turning user errors into one line and exit status 2."""
+    from fgbias import io
     from fgbias.threads import configure_threads
 
+    io.COMMAND_LINE = ["fgbias", *(sys.argv[1:] if argv is None else argv)]
     configure_threads()
     try:
         app(args=argv, standalone_mode=False)

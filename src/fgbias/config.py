@@ -65,16 +65,19 @@ class SynchrotronSim(_Strict):
         -3.0, description="uniform index, or 'model4': the Miville-Deschenes et al. (2008) model-4 map"
     )
     curvature: float = Field(0.0, description="C in (nu/nu0)^(beta + C ln(nu/nu0)); test C: -0.3")
-    nu0_ghz: float = Field(23.0, description="template frequency (WMAP K band)")
-    template_fits: str | None = Field(None, description="user Q/U template FITS at nu0 (uK_RJ unless its header says)")
+    nu0_ghz: float = Field(23.0, gt=0, description="template frequency (WMAP K band)")
+    # description corrected by the test suite: a map whose header states no unit is refused
+    template_fits: str | None = Field(None, description="user Q/U (or I/Q/U) template FITS at nu0; its header "
+                                      "must state the unit (TUNITn/BUNIT, e.g. uK_RJ)")
 
 
 class DustSim(_Strict):
     enabled: bool = True
     model: Literal["power_law", "mbb", "two_component"] = "power_law"
     beta: float = Field(1.5, description="emissivity index (power_law, mbb)")
-    temperature_k: float = Field(19.6, description="temperature of the one-component mbb [K]")
-    nu0_ghz: float = Field(353.0, description="template frequency")
+    # gt=0 (test-suite fix): a negative temperature or frequency gave finite but meaningless maps
+    temperature_k: float = Field(19.6, gt=0, description="temperature of the one-component mbb [K]")
+    nu0_ghz: float = Field(353.0, gt=0, description="template frequency")
     polarization: Literal["fraction", "template"] = Field(
         "fraction",
         description="'fraction': P = pol_fraction * I_dust along the real dust angles (the paper's "
@@ -83,12 +86,13 @@ class DustSim(_Strict):
     )
     pol_fraction: float = Field(0.04, description="observed dust polarization fraction (paper: ~4%)")
     # two-component (FDS 1999 model 7) parameters
-    t2_k: float = 16.4
+    t2_k: float = Field(16.4, gt=0)
     alpha1: float = 1.5
     alpha2: float = 2.6
-    f1: float = 0.0309
-    q1_over_q2: float = 11.2
-    template_fits: str | None = Field(None, description="user I/Q/U or Q/U template FITS at nu0")
+    f1: float = Field(0.0309, ge=0, le=1)
+    q1_over_q2: float = Field(11.2, gt=0)
+    template_fits: str | None = Field(None, description="user I/Q/U or Q/U template FITS at nu0; its header "
+                                      "must state the unit (TUNITn/BUNIT)")
 
     @field_validator("pol_fraction")
     @classmethod
@@ -101,15 +105,15 @@ class DustSim(_Strict):
 class FreeFreeSim(_Strict):
     enabled: bool = False
     beta: float = Field(-2.14, description="power-law index in antenna temperature")
-    nu0_ghz: float = 30.0
-    pol_fraction: float = Field(0.01, description="polarized along the dust angles (paper: 1%)")
+    nu0_ghz: float = Field(30.0, gt=0)
+    pol_fraction: float = Field(0.01, ge=0, le=1, description="polarized along the dust angles (paper: 1%)")
 
 
 class SpinningDustSim(_Strict):
     enabled: bool = False
-    nu_peak_ghz: float = Field(30.0, description="peak frequency of the SpDust2 CNM emissivity")
-    nu0_ghz: float = 30.0
-    pol_fraction: float = Field(0.01, description="polarized along the dust angles (paper: 1%)")
+    nu_peak_ghz: float = Field(30.0, gt=0, description="peak frequency of the SpDust2 CNM emissivity")
+    nu0_ghz: float = Field(30.0, gt=0)
+    pol_fraction: float = Field(0.01, ge=0, le=1, description="polarized along the dust angles (paper: 1%)")
 
 
 class MaskSim(_Strict):
@@ -319,12 +323,36 @@ def describe_model(model: ModelConfig) -> str:
 # --------------------------------------------------------------------------- loading
 
 
+#: pydantic error types that only say "this union branch does not fit the input's type".
+_BRANCH_MISMATCH = {"float_type", "float_parsing", "int_type", "int_parsing", "model_type", "dict_type",
+                    "literal_error", "string_type", "bool_type", "bool_parsing", "list_type"}
+
+
+def _is_branch_tag(part) -> bool:
+    # pydantic names union branches in error locations ('float', "literal['model4']",
+    # 'function-after[_bounds(), Prior]'); they are not keys the user wrote
+    return isinstance(part, str) and (part in {"float", "int", "str", "bool"} or "[" in part)
+
+
 def _format_validation_error(exc: ValidationError, source: str) -> str:
-    err = exc.errors()[0]
-    loc = ".".join(str(p) for p in err["loc"] if not isinstance(p, int) or True)
+    # Test-suite fix: for a union field (a number or a prior table) pydantic lists one error per
+    # branch and the first, "Input should be a valid number", hid the real problem (e.g. a
+    # negative prior sigma); report the first error that is not a mere branch-type mismatch,
+    # without the branch tags in its location, and name a missing key as such.
+    errors = exc.errors()
+    err = next((e for e in errors if e["type"] not in _BRANCH_MISMATCH), errors[0])
+    loc = ".".join(str(p) for p in err["loc"] if not _is_branch_tag(p))
     if err["type"] == "extra_forbidden":
         return f"unknown key {loc!r} in {source}"
+    if err["type"] == "missing":
+        return f"missing key {loc!r} in {source}"
     msg = err["msg"].removeprefix("Value error, ")
+    if err["type"] in _BRANCH_MISMATCH:
+        # no branch fits: say what each would have accepted ("a valid number or 'model4'")
+        alts = [e["msg"].split(", unable to")[0] for e in errors if e["type"] in _BRANCH_MISMATCH
+                and [p for p in e["loc"] if not _is_branch_tag(p)] == [p for p in err["loc"] if not _is_branch_tag(p)]]
+        alts = list(dict.fromkeys(alts))
+        msg = alts[0] + "".join(" or " + x.removeprefix("Input should be ") for x in alts[1:])
     inp = err.get("input")
     shown = "" if isinstance(inp, dict) or msg.endswith(repr(inp)) or str(inp) in msg else f" (got {inp!r})"
     return f"invalid {loc} in {source}: {msg}{shown}"
@@ -369,13 +397,39 @@ def case_ids() -> list[str]:
     return [c for c in CASE_ORDER if c in cases] + sorted(set(cases) - set(CASE_ORDER))
 
 
+def _resolve_paths(data: dict, base: Path) -> None:
+    """Make the file paths of a user case absolute, relative to the case file's folder.
+
+    The resolved config written with every run then names the same files wherever it is read.
+    """
+    sim = data.get("simulation")
+    if not isinstance(sim, dict):
+        return
+
+    def fix(value):
+        if isinstance(value, str) and value.endswith((".fits", ".fits.gz", ".fit", ".toml")):
+            p = Path(value).expanduser()
+            return str(p if p.is_absolute() else (base / p))
+        return value
+
+    for comp in ("synchrotron", "dust"):
+        if isinstance(sim.get(comp), dict) and "template_fits" in sim[comp]:
+            sim[comp]["template_fits"] = fix(sim[comp]["template_fits"])
+    if isinstance(sim.get("mask"), dict) and "path" in sim["mask"]:
+        sim["mask"]["path"] = fix(sim["mask"]["path"])
+    if isinstance(sim.get("instrument"), list):
+        sim["instrument"] = [fix(v) for v in sim["instrument"]]
+
+
 def get_case(case_id: str) -> CaseConfig:
     """An embedded case by id (``'1'``, ``'A'``, ..., ``'F3'``), or a user case TOML file."""
     cases = _embedded()
     if case_id in cases:
         return cases[case_id]
     if str(case_id).endswith(".toml"):
-        return case_from_dict(load_toml(case_id), str(case_id))
+        data = load_toml(case_id)
+        _resolve_paths(data, Path(case_id).resolve().parent)
+        return case_from_dict(data, str(case_id))
     raise ConfigError(f"unknown test id {case_id!r}: known ids are {', '.join(case_ids())}")
 
 

@@ -95,8 +95,10 @@ def _channel_from_dict(spec: dict, where: str) -> Channel:
         )
     form = forms[0]
     value = float(spec[form])
-    if not (value >= 0 and math.isfinite(value)):
-        raise ConfigError(f"channel {name}: negative or non-finite noise level {form} = {value}")
+    # Test-suite fix: zero is refused too -- the separation and likelihood weight by 1/sigma^2,
+    # and Observation rejected a zero sigma later with a message that did not name the channel.
+    if not (value > 0 and math.isfinite(value)):
+        raise ConfigError(f"channel {name}: negative, zero or non-finite noise level {form} = {value}")
     if form == "delta_t_over_t":
         if fwhm <= 0:
             raise ConfigError(f"channel {name}: delta_t_over_t needs a positive fwhm_arcmin, got {fwhm}")

@@ -101,6 +101,19 @@ def _header_unit(header: fits.Header, field: int) -> str | None:
     return None
 
 
+def _check_table_length(hdul, fields: tuple[int, ...], what: str) -> None:
+    """MapError naming the length when a full-sky binary table is not 12 Nside^2 pixels long."""
+    if len(hdul) < 2 or not hasattr(hdul[1], "columns"):
+        return
+    hdr, cols = hdul[1].header, hdul[1].columns
+    if str(hdr.get("INDXSCHM", "IMPLICIT")).strip().upper() == "EXPLICIT":
+        return  # partial-sky (explicit pixel index) files: healpy checks those
+    if max(fields) >= len(cols):
+        raise MapError(f"{what} has {len(cols)} field(s); field index {max(fields)} was asked for")
+    npix = int(hdr.get("NAXIS2", 0)) * int(getattr(cols[fields[0]].format, "repeat", 1) or 1)
+    nside_of_length(npix, what)
+
+
 def read_map(
     path: str | Path,
     fields: tuple[int, ...] = (0, 1),
@@ -135,6 +148,9 @@ def read_map(
             hdr = hdul[1].header if len(hdul) > 1 else hdul[0].header
             header = dict(hdr)
             file_unit = unit or _header_unit(hdr, fields[0])
+            # Test-suite fix: healpy's own message for a table of the wrong length ("Wrong pixel
+            # number") does not name the length; check it first so the error does.
+            _check_table_length(hdul, fields, what)
         data = hp.read_map(str(p), field=list(fields), nest=False, dtype=np.float64)
     except (OSError, IndexError, ValueError, TypeError, KeyError) as exc:
         raise MapError(f"cannot read HEALPix map {p}: {exc}") from None
@@ -195,6 +211,10 @@ def git_commit() -> str | None:
     return out.stdout.strip() + ("-dirty" if dirty else "")
 
 
+#: The command line of this process, set by :func:`fgbias.cli.main` (``sys.argv`` otherwise).
+COMMAND_LINE: list[str] | None = None
+
+
 def provenance(**extra) -> dict:
     """Who made a product and how: version, commit, command line, platform, time."""
     import healpy
@@ -204,7 +224,7 @@ def provenance(**extra) -> dict:
         "package": "fgbias",
         "version": __version__,
         "git_commit": git_commit(),
-        "command_line": [Path(sys.argv[0]).name, *sys.argv[1:]],
+        "command_line": COMMAND_LINE if COMMAND_LINE is not None else [Path(sys.argv[0]).name, *sys.argv[1:]],
         "python": platform.python_version(),
         "numpy": np.__version__,
         "scipy": scipy.__version__,

@@ -1,0 +1,164 @@
+"""The simulated foreground truth of each Table-1 case against its SED formula.
+
+The truth maps are stored in uK_CMB; they are taken back to uK_RJ here with astropy's
+equivalencies (conftest ``ref.cmb_to_rj``), so the unit conversion of the simulator is checked
+along the way. Every pixel of a component shares one SED, so the maps at two channels must be
+proportional with the formula's ratio; the comparisons use ``atol = 1e-12 x max`` for pixels
+where Q or U crosses zero and rtol at float64 rounding (1e-10: a handful of operations on
+values that span 4 decades).
+"""
+
+from __future__ import annotations
+
+import healpy as hp
+import numpy as np
+import pytest
+
+from fgbias import sed
+from fgbias.config import get_case
+from fgbias.sky.foregrounds import PolarizedFraction, build_foregrounds
+from fgbias.sky.simulate import simulate
+from fgbias.sky.templates import real_templates
+
+NSIDE = 8
+RTOL = 1e-10
+
+
+def _truth_rj(sky, name: str, ref) -> dict[float, np.ndarray]:
+    """Component ``name`` at each channel, in uK_RJ (astropy's conversion)."""
+    return {ch.freq_ghz: sky.components[name][i] * ref.cmb_to_rj(ch.freq_ghz)
+            for i, ch in enumerate(sky.observation.channels)}
+
+
+def _close(a: np.ndarray, b: np.ndarray, rtol: float = RTOL) -> None:
+    np.testing.assert_allclose(a, b, rtol=rtol, atol=1e-12 * np.abs(b).max())
+
+
+@pytest.fixture(scope="module")
+def templates():
+    return real_templates(NSIDE)
+
+
+def test_test1_power_laws(templates, ref) -> None:
+    sky = simulate(get_case("1"), 0.0, 0, nside=NSIDE)
+    sync, dust = _truth_rj(sky, "synchrotron", ref), _truth_rj(sky, "dust", ref)
+    for nu in sync:
+        _close(sync[nu], templates.sync_qu * (nu / 23.0) ** -3.0)
+        _close(dust[nu], dust[353.0] * (nu / 353.0) ** 1.5)
+    # the paper's dust: P = 4% of the dust intensity at 353 GHz, along the real dust angles
+    p353 = np.hypot(*dust[353.0])
+    _close(p353, 0.04 * templates.dust_i)
+    gamma = 0.5 * np.arctan2(dust[353.0][1], dust[353.0][0])
+    np.testing.assert_allclose(np.cos(2 * (gamma - templates.dust_angle)), 1.0, atol=1e-10)
+
+
+def test_test2_model4_synchrotron(templates, ref) -> None:
+    sky = simulate(get_case("2"), 0.0, 0, nside=NSIDE)
+    sync = _truth_rj(sky, "synchrotron", ref)
+    for nu in sync:
+        _close(sync[nu], templates.sync_qu * (nu / 23.0) ** templates.sync_beta)
+    # the index of the truth, recovered per pixel from two channels, is the model-4 map
+    beta = np.log(np.hypot(*sync[100.0]) / np.hypot(*sync[30.0])) / np.log(100.0 / 30.0)
+    np.testing.assert_allclose(beta, templates.sync_beta, atol=1e-10)
+
+
+def test_testA_two_component_dust(ref) -> None:
+    sky = simulate(get_case("A"), 0.0, 0, nside=NSIDE)
+    dust = _truth_rj(sky, "dust", ref)
+    formula = ref.fds_sed(np.array(list(dust)), 353.0)  # FDS99 model 7, T1 by quadrature
+    for (nu, m), f in zip(dust.items(), formula):
+        # T1 by quadrature vs fgbias's closed form differ by ~1e-10 relative: rtol 1e-8 (test_sed)
+        _close(m, dust[353.0] * f, rtol=1e-8)
+    # what test A is about: relative to the baseline's beta_d = 1.5 power law pivoted at 353 GHz,
+    # the two-component sky is brighter by 19% at 217 GHz, 39% at 100 GHz and 53% at 30 GHz
+    # (Planck-law suppression of the warm species at 353 GHz, the cold species at low frequency)
+    excess = [np.median(np.hypot(*dust[nu]) / np.hypot(*dust[353.0])) / (nu / 353.0) ** 1.5
+              for nu in (217.0, 100.0, 30.0)]
+    assert excess[0] > 1.1 and excess[0] < excess[1] < excess[2]
+
+
+def test_testC_curvature(templates, ref) -> None:
+    sky = simulate(get_case("C"), 0.0, 0, nside=NSIDE)
+    sync = _truth_rj(sky, "synchrotron", ref)
+    for nu in sync:
+        lr = np.log(nu / 23.0)
+        _close(sync[nu], templates.sync_qu * (nu / 23.0) ** (-3.0 - 0.3 * lr))
+    # ratio between two channels: the log-parabola, not a power law
+    lr30, lr100 = np.log(30.0 / 23.0), np.log(100.0 / 23.0)
+    expected = np.exp((-3.0 - 0.3 * lr100) * lr100 - (-3.0 - 0.3 * lr30) * lr30)
+    _close(sync[100.0], sync[30.0] * expected)
+    assert expected < (100.0 / 30.0) ** -3.0 * 0.75  # curvature steepens by > 25% in amplitude
+
+
+def test_testD_free_free(templates, ref) -> None:
+    sky = simulate(get_case("D"), 0.0, 0, nside=NSIDE)
+    ff, dust = _truth_rj(sky, "freefree", ref), _truth_rj(sky, "dust", ref)
+    for nu in ff:
+        # 1% of the intensity, power law -2.14 from 30 GHz, along the dust angles
+        _close(np.hypot(*ff[nu]), 0.01 * templates.freefree_i * (nu / 30.0) ** -2.14)
+        cos = np.sum(ff[nu] * dust[nu], axis=0) / (np.hypot(*ff[nu]) * np.hypot(*dust[nu]))
+        np.testing.assert_allclose(cos, 1.0, atol=1e-10)
+
+
+def test_testD_free_free_against_pysm_100ghz(shared_dir) -> None:
+    # at Nside 64, the shipped resolution, 1% of the PySM free-free intensity at 100 GHz
+    i100 = hp.read_map(str(shared_dir / "data" / "pysm2" / "check4freef_100p0_64.fits"), field=0, dtype=np.float64)
+    models = build_foregrounds(get_case("D").simulation, real_templates(64), 64)
+    ff = next(m for m in models if m.name == "freefree")
+    # float32 maps and an index reproduced to 4e-8 (test_sed): 1e-6
+    np.testing.assert_allclose(np.hypot(*ff.get_emission(100.0)), 0.01 * i100, rtol=1e-6)
+
+
+def test_testE_spinning_dust(templates, ref, shared_dir) -> None:
+    sky = simulate(get_case("E"), 0.0, 0, nside=NSIDE)
+    ame = _truth_rj(sky, "spinning_dust", ref)
+    table = np.loadtxt(shared_dir / "data" / "pysm2" / "emissivity.txt")
+    lnj = lambda nu: np.interp(np.log(nu), np.log(table[:, 0]), np.log(table[:, 1]))  # noqa: E731
+    for nu in ame:
+        scale = np.exp(lnj(nu) - lnj(30.0)) * (30.0 / nu) ** 2  # T_RJ ∝ j_nu / nu^2
+        _close(np.hypot(*ame[nu]), 0.01 * templates.ame_i * scale)
+    assert isinstance(next(m for m in build_foregrounds(get_case("E").simulation, templates, NSIDE)
+                           if m.name == "spinning_dust"), PolarizedFraction)
+
+
+def test_cases_without_extra_components() -> None:
+    # tests 1, A, C have only synchrotron and dust; D adds free-free, E spinning dust
+    names = {cid: sorted(simulate(get_case(cid), 0.0, 0, nside=4).components) for cid in ("1", "A", "C", "D", "E")}
+    assert names["1"] == names["A"] == names["C"] == ["dust", "synchrotron"]
+    assert names["D"] == ["dust", "freefree", "synchrotron"]
+    assert names["E"] == ["dust", "spinning_dust", "synchrotron"]
+    # the SED module's two-component dust is what test A's dust model calls
+    assert sed.two_component_dust(100.0, 353.0) != sed.power_law(100.0, 353.0, 1.5)
+
+
+def test_user_templates(tmp_path, ref) -> None:
+    """User FITS templates replace the shipped ones: a synchrotron Q/U map in K_RJ at Nside 16
+    and a dust I/Q/U map in MJy/sr at Nside 16, simulated at Nside 8 (downgraded on reading)."""
+    import healpy as hp
+
+    from fgbias.config import case_from_dict
+    from fgbias.io import write_map
+
+    rng = np.random.default_rng(0)
+    sync = rng.normal(size=(2, 3072)) * 1e-5  # K_RJ at 23 GHz
+    write_map(tmp_path / "sync.fits", sync, "K_RJ", freq_ghz=23.0)
+    dust_i = np.abs(rng.normal(size=3072)) + 1.0  # MJy/sr at 353 GHz
+    dust_qu = rng.normal(size=(2, 3072)) * 0.05
+    write_map(tmp_path / "dust.fits", np.vstack([dust_i, dust_qu]), "MJy/sr", freq_ghz=353.0,
+              names=("I_STOKES", "Q_STOKES", "U_STOKES"))
+    case = case_from_dict({"id": "u", "name": "u", "simulation": {
+        "synchrotron": {"template_fits": str(tmp_path / "sync.fits")},
+        "dust": {"template_fits": str(tmp_path / "dust.fits")}}})
+    sky = simulate(case, 0.0, 0, nside=NSIDE)
+    truth_sync, truth_dust = _truth_rj(sky, "synchrotron", ref), _truth_rj(sky, "dust", ref)
+    # MJy/sr -> uK_RJ at 353 GHz: 1 / (2 k nu^2 / c^2) in MJy/sr per K (astropy via brightness_temperature)
+    import astropy.units as u
+
+    mjysr_to_ukrj = (1.0 * u.MJy / u.sr).to(u.uK, equivalencies=u.brightness_temperature(353.0 * u.GHz)).value
+    down = lambda m: np.atleast_2d(hp.ud_grade(m, NSIDE))  # noqa: E731 - sub-pixel mean
+    _close(truth_sync[30.0], down(sync) * 1e6 * (30.0 / 23.0) ** -3.0)
+    i353, qu353 = down(dust_i)[0] * mjysr_to_ukrj, down(dust_qu) * mjysr_to_ukrj
+    # 'fraction' mode: P = 4% of the user's intensity along the user's angles
+    _close(np.hypot(*truth_dust[353.0]), 0.04 * i353)
+    cos = np.sum(truth_dust[353.0] * qu353, axis=0) / (np.hypot(*truth_dust[353.0]) * np.hypot(*qu353))
+    np.testing.assert_allclose(cos, 1.0, atol=1e-10)
