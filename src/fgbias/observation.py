@@ -120,6 +120,8 @@ def read_observation(path: str | Path, nside: int | None = None) -> Observation:
     are read in whatever unit their headers state and converted to uK_CMB.
     """
     root = Path(path)
+    if root.suffix == ".toml":
+        return read_observation_config(root, nside=nside)
     noise_path = root / "noise.json"
     if not noise_path.is_file():
         raise ConfigError(f"not a simulation folder (no noise.json): {root}")
@@ -161,3 +163,79 @@ def read_observation(path: str | Path, nside: int | None = None) -> Observation:
         mask=mask,
         meta={"source": str(root)},
     )
+
+
+_CHANNEL_KEYS = {"name", "freq_ghz", "map", "unit", "fields", "sigma_uk", "sigma_unit", "sigma_map", "depth_uk_arcmin"}
+
+
+def read_observation_config(path: str | Path, nside: int | None = None) -> Observation:
+    """An observation of user maps described by a TOML file (real data, e.g. WMAP).
+
+    Example::
+
+        nside = 16                      # downgrade everything to this Nside (optional)
+        mask = "mask.fits"              # 1 = keep (optional; downgraded, kept where > 0.5)
+        [[channels]]
+        name = "WMAP_V"
+        freq_ghz = 61.0
+        map = "wmap_band_iqumap_r9_7yr_V_v4_udgraded32.fits"
+        unit = "mK_CMB"                 # only if the FITS header does not state it
+        fields = [1, 2]                 # the Q and U columns (default [0, 1])
+        sigma_uk = 8.0                  # white-noise sigma per pixel AT THE TARGET Nside ...
+        sigma_unit = "uK_CMB"           # ... in this unit (default uK_CMB); or depth_uk_arcmin
+
+    Paths are relative to the TOML file. The maps are converted to uK_CMB.
+    """
+    from fgbias.config import load_toml
+    from fgbias.sky.mask import user_mask
+    from fgbias.units import conversion_factor, pixel_side_arcmin
+
+    path = Path(path)
+    data = load_toml(path)
+    base = path.resolve().parent
+    unknown = set(data) - {"nside", "mask", "channels", "model", "description"}
+    if unknown:
+        raise ConfigError(f"unknown key {sorted(unknown)[0]!r} in {path}")
+    target = data.get("nside", nside) if nside is None else nside
+    specs = data.get("channels") or []
+    if not specs:
+        raise ConfigError(f"no [[channels]] in {path}")
+    channels, maps, sigmas = [], [], []
+    for spec in specs:
+        bad = set(spec) - _CHANNEL_KEYS
+        if bad:
+            raise ConfigError(f"unknown key {sorted(bad)[0]!r} in a channel of {path}")
+        try:
+            name, freq, fname = str(spec["name"]), float(spec["freq_ghz"]), str(spec["map"])
+        except KeyError as exc:
+            raise ConfigError(f"a channel of {path} lacks {exc.args[0]!r}") from None
+        mf = read_map(base / fname, fields=tuple(spec.get("fields", (0, 1))), unit=spec.get("unit"),
+                      to_unit=MAP_UNIT, nside=target, freq_ghz=freq, what=f"channel {name} map {fname}")
+        px = pixel_side_arcmin(mf.nside)
+        unit = spec.get("sigma_unit", MAP_UNIT)
+        if "sigma_uk" in spec:
+            sig = float(spec["sigma_uk"]) * conversion_factor(unit, MAP_UNIT, freq)
+            sigma = np.full_like(mf.maps, sig)
+        elif "depth_uk_arcmin" in spec:
+            sigma = np.full_like(mf.maps, float(spec["depth_uk_arcmin"]) / px * conversion_factor(unit, MAP_UNIT, freq))
+        elif "sigma_map" in spec:
+            sigma = read_map(base / spec["sigma_map"], fields=(0, 1), unit=spec.get("sigma_unit"), to_unit=MAP_UNIT,
+                             freq_ghz=freq, what=f"channel {name} sigma map").maps
+            if sigma.shape != mf.maps.shape:
+                raise MapError(f"channel {name}: sigma map has {sigma.shape[-1]} pixels, the map {mf.maps.shape[-1]}")
+        else:
+            raise ConfigError(f"channel {name} of {path}: give its noise as sigma_uk, depth_uk_arcmin or sigma_map")
+        if np.any(sigma <= 0):
+            raise MapError(f"channel {name}: negative or zero noise level {float(sigma.min())}")
+        channels.append(Channel(name=name, freq_ghz=freq, depth_uk_arcmin=float(sigma.flat[0]) * px))
+        maps.append(mf.maps)
+        sigmas.append(sigma)
+    shapes = {m.shape for m in maps}
+    if len(shapes) != 1:
+        raise MapError(f"the channels of {path} have different Nside; set nside = N to downgrade them to one")
+    mask = None
+    if data.get("mask"):
+        mask = user_mask(str(base / data["mask"]), nside_of_length(maps[0].shape[-1]))
+    order = np.argsort([c.freq_ghz for c in channels], kind="stable")
+    return Observation(channels=tuple(channels[i] for i in order), maps=np.stack([maps[i] for i in order]),
+                       sigma=np.stack([sigmas[i] for i in order]), mask=mask, meta={"source": str(path)})

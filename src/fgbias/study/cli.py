@@ -39,7 +39,13 @@ def paper_cmd(
     if nside is not None:
         kw["nside"] = nside
     cfg = quick_config(**kw) if quick else StudyConfig(**kw)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    # the study's own log (stage timings); third-party loggers (healpy's INFO chatter) stay quiet
+    log = logging.getLogger("fgbias")
+    if not log.handlers:
+        handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter("%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S"))
+        log.addHandler(handler)
+    log.setLevel(logging.INFO)
     res = run_paper(out, cfg, executor=executor, workers=workers, scheduler=scheduler, progress=not no_progress)
     t = res["timings"]
     typer.echo(f"wrote {out}/table.md, table.json, table.csv, figures/ ({len(res['figures'])}), report.html "

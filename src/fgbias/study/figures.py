@@ -39,7 +39,7 @@ def _plot_curves(ax, idx, results, cases, r_in, title):
         cell = idx.get((cid, r_in, 0))
         if cell is None:
             continue
-        curve = read_curve(Path(results[cell.like_r.key].path) / "r_grid.csv")
+        curve = read_curve(Path(results[cell.like_r.key].path) / "likelihood" / "r_grid.csv")
         keep = curve["r"] >= 0
         x, p = curve["r"][keep], curve["posterior"][keep]
         style = "-" if cid in ("1", "2") else "--"

@@ -134,13 +134,6 @@ def build_tasks(cfg: StudyConfig) -> tuple[list[Task], list[CellTasks]]:
 # --------------------------------------------------------------------------- aggregation
 
 
-def _detached(curve: dict[str, np.ndarray]) -> bool:
-    x, lnl = curve["r"], curve["lnL"]
-    ok = x >= 0
-    lnl = lnl[ok]
-    return bool(lnl[0] < lnl.max() - 0.5)
-
-
 def _fmt_paper(case: CaseConfig, r: float) -> dict:
     p = case.paper
     if r == 0.0:
@@ -156,15 +149,13 @@ def _fmt_paper(case: CaseConfig, r: float) -> dict:
 
 def aggregate(cfg: StudyConfig, cells: list[CellTasks], results: dict) -> list[dict]:
     """One table row per (case, r): the paper's Table 2 with our numbers and the paper's."""
-    from fgbias.study.stages import read_curve
-
     cases = {c.id: c for c in resolve_cases(cfg.cases)}
     summ = {}
     for cell in cells:
         res_r, res_t = results[cell.like_r.key], results[cell.like_tau.key]
-        curve = read_curve(Path(res_r.path) / "r_grid.csv")
+        # detached: zero outside the 1-sigma likelihood-ratio interval, L(0) < exp(-1/2) L_max
         summ[(cell.case, cell.r, cell.realization)] = {"r": res_r.summary, "tau": res_t.summary,
-                                                       "detached": _detached(curve)}
+                                                       "detached": res_r.summary["detection_sigma"] > 1.0}
     rows = []
     for r in cfg.r_inputs:
         for cid in cfg.cases:
@@ -187,7 +178,7 @@ def aggregate(cfg: StudyConfig, cells: list[CellTasks], results: dict) -> list[d
             row = {
                 "case": cid, "name": case.name, "category": case.category, "baseline": base, "r_input": r,
                 "r_mean": avg("mean", "r"), "r_sigma": avg("sigma", "r"), "r_upper95": avg("upper95", "r"),
-                "r_ml": avg("ml", "r") if "ml" in per[0]["r"] else None,
+                "r_ml": avg("ml", "r"), "r_detection_sigma": avg("detection_sigma", "r"),
                 "r_detached": bool(np.mean([s["detached"] for s in per]) >= 0.5),
                 "r_bias_sigma": float(np.mean(rb)) if rb else None, "r_bias_sigma_se": se(rb),
                 "tau_mean": avg("mean", "tau"), "tau_sigma": avg("sigma", "tau"),

@@ -54,30 +54,25 @@ def separate_task(params: dict, inputs: dict[str, Path], workdir: Path) -> dict:
     return {"timings": summary.get("timings", {}), "sampler": params["sampler"]}
 
 
-def write_curve(path: Path, names: list[str], columns: list[np.ndarray]) -> None:
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(names)
-        for row in zip(*columns):
-            w.writerow([repr(float(v)) for v in row])
-
-
 def read_curve(path: Path) -> dict[str, np.ndarray]:
+    """A likelihood grid written by ``fgbias likelihood`` (``#`` comment line, then a CSV header)."""
     with open(path, newline="") as fh:
-        rows = list(csv.reader(fh))
+        rows = [row for row in csv.reader(line for line in fh if not line.startswith("#"))]
     head, body = rows[0], np.array(rows[1:], dtype=float)
     return {h: body[:, i] for i, h in enumerate(head)}
 
 
 def likelihood_task(params: dict, inputs: dict[str, Path], workdir: Path) -> dict:
-    """The 1-D likelihood of ``param`` ('r' at fixed ``tau``, or 'tau' at fixed ``r``)."""
-    from fgbias.likelihood import likelihood_from_separation, write_likelihood
+    """The 1-D likelihood of ``param`` ('r' at fixed ``tau``, or 'tau' at fixed ``r``).
+
+    Writes ``likelihood/<param>_grid.csv``, ``<param>_summary.json`` and the plot, exactly as
+    ``fgbias likelihood SEPDIR --param P`` does.
+    """
+    from fgbias.likelihood.cli import run_likelihood
 
     sepdir = _only(inputs) / "separation"
-    like = likelihood_from_separation(sepdir, lmax=params.get("lmax"))
-    if params["param"] == "r":
-        curve = like.r_curve(r_grid=params.get("grid"), tau=params["tau"])
-    else:
-        curve = like.tau_curve(tau_grid=params.get("grid"), r=params["r"])
-    write_likelihood(curve, Path(workdir), params["param"])
-    return curve.summary()
+    summary = run_likelihood(sepdir, params["param"], Path(workdir) / "likelihood", tau=params.get("tau", 0.1),
+                             r=params.get("r", 0.0))
+    summary.pop("provenance", None)
+    summary.pop("inputs", None)
+    return summary

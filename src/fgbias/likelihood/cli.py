@@ -1,0 +1,155 @@
+"""``fgbias likelihood SEPDIR --param r|tau|r,tau --out DIR``: the pixel likelihood of a separation.
+
+Reads ``SEPDIR/cmb_mean.fits`` (Q/U, uK_CMB), ``SEPDIR/cmb_cov.h5`` (uK_CMB^2, with its block
+structure) and ``SEPDIR/mask.fits`` (1 = keep; or ``--mask FILE``), and writes, atomically
+(the folder appears complete or not at all):
+
+``DIR/<param>_grid.csv``
+    the grid: value(s), ``lnL`` (natural log, constant included) and the normalized posterior
+    density (flat prior, r >= 0); ``<param>`` is ``r``, ``tau`` or ``r_tau``;
+``DIR/<param>_summary.json``
+    mean, sigma, 95% upper limit (r), maximum likelihood, intervals, the grid, timings and
+    provenance;
+``DIR/<param>_likelihood.png``
+    the curve (or the 2-D contours with marginals).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+from typing import Annotated, Optional
+
+import numpy as np
+import typer
+
+from fgbias.errors import ConfigError, MapError
+
+__all__ = ["likelihood_cmd", "run_likelihood", "PARAMS"]
+
+PARAMS = ("r", "tau", "r,tau")
+
+
+def _read_inputs(sepdir: Path, mask_path: Path | None):
+    from fgbias.io import read_map
+    from fgbias.products import read_cmb_mean, read_covariance
+
+    sepdir = Path(sepdir)
+    if not sepdir.is_dir():
+        raise MapError(f"separation folder not found: {sepdir}")
+    cmb = read_cmb_mean(sepdir / "cmb_mean.fits")
+    cov = read_covariance(sepdir / "cmb_cov.h5")
+    mpath = Path(mask_path) if mask_path is not None else sepdir / "mask.fits"
+    mask = read_map(mpath, fields=(0,), unit="dimensionless", what=f"mask {mpath}").maps[0]
+    if np.any((mask < 0) | (mask > 1)):
+        raise MapError(f"mask {mpath} has values outside [0, 1] (min {mask.min():g}, max {mask.max():g})")
+    return cmb, cov, mask, mpath
+
+
+def _write_csv(path: Path, header: list[str], columns: list[np.ndarray], comment: str) -> None:
+    with open(path, "w", newline="") as fh:
+        fh.write(f"# {comment}\n")
+        w = csv.writer(fh)
+        w.writerow(header)
+        for row in zip(*columns):
+            w.writerow([repr(float(x)) for x in row])
+
+
+def run_likelihood(
+    sepdir: Path,
+    param: str,
+    out: Path,
+    tau: float = 0.1,
+    r: float = 0.0,
+    r_max: float | None = None,
+    points: int = 1001,
+    regularization: float = 0.0,
+    mask: Path | None = None,
+    overwrite: bool = False,
+) -> dict:
+    """The work behind ``fgbias likelihood``; returns the summary written to ``*_summary.json``."""
+    from fgbias.atomic import atomic_directory
+    from fgbias.io import provenance, write_json
+    from fgbias.likelihood.pixlike import PixelLikelihood, default_r_grid
+    from fgbias.likelihood.plot import plot_curve, plot_surface
+
+    param = param.replace(" ", "")
+    if param not in PARAMS:
+        raise ConfigError(f"unknown --param {param!r}: choose r, tau or r,tau")
+    if not (math.isfinite(tau) and 0 < tau < 1):
+        raise ConfigError(f"--tau must be in (0, 1), got {tau}")
+    if not (math.isfinite(r) and r >= 0):
+        raise ConfigError(f"--r must be finite and >= 0, got {r}")
+    if int(points) < 3:
+        raise ConfigError(f"--points must be at least 3, got {points}")
+    r_grid = None if r_max is None else default_r_grid(r_max, points)
+
+    cmb, cov, mk, mpath = _read_inputs(Path(sepdir), mask)
+    lik = PixelLikelihood(cmb, cov, mk, regularization=regularization)
+    tag = param.replace(",", "_")
+    inputs = {"sepdir": str(Path(sepdir).resolve()), "mask": str(Path(mpath).resolve()),
+              "covariance_kind": cov.kind, "n_pixels": int(lik.pixels.size), "n": int(lik.n),
+              "nside": int(lik.nside), "regularization_uK2": float(regularization)}
+
+    if param == "r":
+        curve = lik.r_curve(r_grid, tau=tau, points=points)
+        summary = curve.summary()
+        post = curve.posterior()
+        cols, header = [curve.values, curve.lnl, post], ["r", "lnL", "posterior"]
+        comment = (f"r likelihood at fixed tau = {tau:g}; r dimensionless; lnL natural log (constant -n/2 ln 2pi "
+                   f"included, maps in uK_CMB); posterior density per unit r, flat prior r >= 0 (0 below)")
+    elif param == "tau":
+        curve = lik.tau_curve(None, r=r)
+        summary = curve.summary()
+        post = curve.posterior()
+        cols, header = [curve.values, curve.lnl, post], ["tau", "lnL", "posterior"]
+        comment = (f"tau likelihood at fixed r = {r:g}, A_s exp(-2 tau) fixed; tau dimensionless; lnL natural log; "
+                   f"posterior density per unit tau (flat prior on the grid)")
+    else:
+        surf = lik.r_tau_surface(r_grid=None if r_grid is None else r_grid[r_grid >= 0])
+        summary = surf.summary()
+        post = surf.posterior()
+        rr, tt = np.meshgrid(surf.r, surf.tau)
+        cols, header = [rr.ravel(), tt.ravel(), surf.lnl.ravel(), post.ravel()], ["r", "tau", "lnL", "posterior"]
+        comment = "2-D (r, tau) likelihood; lnL natural log; posterior density per unit r per unit tau (flat prior, r >= 0)"
+    summary["inputs"] = inputs
+    summary["units"] = {"r": "dimensionless", "tau": "dimensionless", "maps": "uK_CMB", "covariance": "uK_CMB^2"}
+    summary["provenance"] = provenance(stage="likelihood")
+
+    with atomic_directory(Path(out), overwrite=overwrite) as tmp:
+        _write_csv(tmp / f"{tag}_grid.csv", header, cols, comment)
+        write_json(tmp / f"{tag}_summary.json", summary)
+        if param == "r,tau":
+            plot_surface(surf, tmp / f"{tag}_likelihood.png")
+        else:
+            plot_curve(curve, tmp / f"{tag}_likelihood.png")
+    return summary
+
+
+def likelihood_cmd(
+    sepdir: Annotated[Path, typer.Argument(help="separation output folder (cmb_mean.fits, cmb_cov.h5, mask.fits)")],
+    out: Annotated[Path, typer.Option("--out", help="output folder (must not exist unless --overwrite)")],
+    param: Annotated[str, typer.Option("--param", help="r, tau or r,tau")] = "r",
+    tau: Annotated[float, typer.Option("--tau", help="optical depth held fixed for the r likelihood (shipped grid 0.03..0.20)")] = 0.1,
+    r: Annotated[float, typer.Option("--r", help="tensor-to-scalar ratio held fixed for the tau likelihood")] = 0.0,
+    r_max: Annotated[Optional[float], typer.Option("--r-max", help="explicit r grid 0..R_MAX (must contain the posterior); default 0..0.5, extended automatically")] = None,
+    points: Annotated[int, typer.Option("--points", help="points of the r grid")] = 1001,
+    regularization: Annotated[float, typer.Option("--regularization", help="white noise (uK_CMB^2) added to the covariance diagonal, only if S + N is singular")] = 0.0,
+    mask: Annotated[Optional[Path], typer.Option("--mask", help="mask FITS (1 = keep) instead of SEPDIR/mask.fits")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="replace an existing output folder")] = False,
+) -> None:
+    """Exact pixel likelihood of r and/or tau from a separation's CMB map and covariance."""
+    s = run_likelihood(sepdir, param, out, tau=tau, r=r, r_max=r_max, points=points,
+                       regularization=regularization, mask=mask, overwrite=overwrite)
+    typer.echo(f"wrote {out}: " + _one_line(s))
+
+
+def _one_line(s: dict) -> str:
+    if s.get("param") == "r,tau":
+        return f"{_one_line(s['r'])}; {_one_line(s['tau'])}; correlation {s['correlation']:.3f}"
+    text = f"{s['param']} = {s['mean']:.4g} +- {s['sigma']:.4g} (ML {s['ml']:.4g})"
+    if s["param"] == "r" and "upper95" in s:
+        text += f", r < {s['upper95']:.4g} (95%)"
+    return text
+

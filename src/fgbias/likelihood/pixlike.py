@@ -1,0 +1,551 @@
+"""Exact pixel likelihood of r and tau from a CMB Q/U map and its covariance (paper sect. 2.2).
+
+``ln L(C_l) = -1/2 [m^T (S + N)^-1 m + ln det (S + N) + n ln 2 pi]`` over the unmasked pixels,
+with ``m = [Q(p), U(p)]`` in uK_CMB, ``N`` the separation's posterior covariance of those
+pixels and ``S`` the signal covariance (:mod:`fgbias.likelihood.signal`) of
+``C_l = scalar(tau) + r tensor(tau)`` from the shipped spectra (``A_s e^{-2 tau}`` fixed).
+
+r (tau fixed).  ``S(r) + N = A + r B`` with ``A = S_scalar + N = L L^T`` and ``B = S_tensor``.
+With ``L^-1 B L^-T = V diag(lambda) V^T`` (one Cholesky, one reduction, one symmetric
+eigendecomposition) and ``y = V^T L^-1 m``::
+
+    ln L(r) = -1/2 [sum_i y_i^2 / (1 + r lambda_i) + sum_i ln(1 + r lambda_i) + ln det A + n ln 2 pi]
+
+which costs O(n) per r, for any r with ``1 + r lambda_max > 0`` (``S + N`` positive definite),
+slightly negative r included.
+
+tau (r fixed).  One Cholesky of ``S(tau) + N`` per tau of the shipped grid (35 values,
+0.03..0.20); ``ln det`` from the factor's diagonal, the quadratic form from one triangular solve.
+
+Numerics: Cholesky and triangular solves only, no explicit inverse.  If ``S + N`` is not
+positive definite a :class:`~fgbias.errors.FgbiasError` says so; ``regularization`` (uK_CMB^2)
+adds that much white noise to the diagonal of ``N``, only when asked.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg as sla
+from scipy.linalg import lapack
+
+from fgbias.errors import FgbiasError, MapError
+from fgbias.io import nside_of_length
+from fgbias.likelihood.signal import SignalGeometry, signal_geometry
+from fgbias.likelihood.summary import CONTAINED_DLNL, LikelihoodCurve, LikelihoodSurface
+from fgbias.products import CMBCovariance
+from fgbias.spectra import CMBSpectra, scalar_tensor, tau_grid
+
+__all__ = ["PixelLikelihood", "default_r_grid", "DEFAULT_R_MAX", "DEFAULT_R_POINTS"]
+
+#: Default r grid: DEFAULT_R_POINTS points on [0, DEFAULT_R_MAX] (extended if needed).
+DEFAULT_R_MAX = 0.5
+DEFAULT_R_POINTS = 1001
+#: Largest r the automatic extension goes to before giving up.
+R_EXTEND_LIMIT = 1000.0
+#: Relative asymmetry of N tolerated (round-off of a covariance written by another code).
+_SYMMETRY_RTOL = 1e-10
+_LN2PI = math.log(2.0 * math.pi)
+#: r values evaluated together by the O(n) formula (bounds the (chunk, n) temporaries).
+_R_CHUNK = 256
+
+SpectraFn = Callable[[float], tuple[CMBSpectra, CMBSpectra]]
+
+
+def default_r_grid(r_max: float = DEFAULT_R_MAX, points: int = DEFAULT_R_POINTS) -> np.ndarray:
+    """``points`` values evenly spaced on ``[0, r_max]``."""
+    if not (math.isfinite(r_max) and r_max > 0):
+        raise FgbiasError(f"r_max must be a positive number, got {r_max}")
+    if int(points) < 3:
+        raise FgbiasError(f"the r grid needs at least 3 points, got {points}")
+    return np.linspace(0.0, float(r_max), int(points))
+
+
+def _not_pd(what: str, n: int) -> FgbiasError:
+    return FgbiasError(
+        f"S + N is not positive definite ({what}, n = {n}); the covariance may be singular: "
+        f"pass regularization=V (white noise of V uK_CMB^2 added to the diagonal of N, "
+        f"--regularization V) if that is acceptable"
+    )
+
+
+def _cholesky(a: np.ndarray, what: str) -> np.ndarray:
+    try:
+        return sla.cholesky(a, lower=True, overwrite_a=True, check_finite=False)
+    except np.linalg.LinAlgError:
+        raise _not_pd(what, a.shape[0]) from None
+
+
+def _logdet(chol: np.ndarray) -> float:
+    return 2.0 * float(np.sum(np.log(np.diag(chol))))
+
+
+@dataclass(frozen=True, eq=False)
+class _RFactor:
+    """Everything the O(n) r likelihood needs at one tau: ``L``, eigenpairs, ``ln det A``."""
+
+    tau: float
+    chol: np.ndarray  # L, lower, A = S_scalar + N = L L^T
+    lam: np.ndarray  # eigenvalues of L^-1 S_tensor L^-T, increasing
+    vecs: np.ndarray  # their eigenvectors (columns)
+    logdet_a: float
+    setup_s: float
+
+    @property
+    def r_min(self) -> float:
+        """Smallest r at which ``S + N`` stays positive definite (``-1/lambda_max``)."""
+        top = float(self.lam[-1])
+        return -math.inf if top <= 0 else -1.0 / top
+
+    def project(self, data: np.ndarray) -> np.ndarray:
+        """``y = V^T L^-1 m`` for data columns (n, k)."""
+        z = sla.solve_triangular(self.chol, data, lower=True, check_finite=False)
+        return self.vecs.T @ z
+
+    def lnl(self, r: np.ndarray, y2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """ln L and the quadratic form, shape (k, r.size), for squared projections y2 (n, k)."""
+        r = np.atleast_1d(np.asarray(r, dtype=float))
+        n = self.lam.size
+        quad = np.empty((y2.shape[1], r.size))
+        logdet = np.empty(r.size)
+        ok = 1.0 + r * self.lam[-1] > 0
+        if self.lam[0] < 0:
+            ok &= 1.0 + r * self.lam[0] > 0
+        for a in range(0, r.size, _R_CHUNK):  # bounded temporaries: (chunk, n)
+            rc = np.where(ok[a:a + _R_CHUNK], r[a:a + _R_CHUNK], 0.0)
+            one = 1.0 + rc[:, None] * self.lam[None, :]
+            quad[:, a:a + _R_CHUNK] = ((1.0 / one) @ y2).T
+            logdet[a:a + _R_CHUNK] = np.sum(np.log(one), axis=1)
+        lnl = -0.5 * (quad + (logdet + self.logdet_a)[None, :] + n * _LN2PI)
+        lnl = np.where(ok[None, :], lnl, -np.inf)
+        quad = np.where(ok[None, :], quad, np.nan)
+        return lnl, quad
+
+
+class PixelLikelihood:
+    """Exact pixel likelihood of a CMB Q/U map, for r and tau.
+
+    Parameters
+    ----------
+    cmb_map : ndarray, shape (2, npix)
+        Q, U in uK_CMB (healpy/COSMO convention, RING): the separation's posterior mean.
+    covariance : CMBCovariance
+        Its posterior covariance (uK_CMB^2), same Nside.
+    mask : ndarray, shape (npix,)
+        True (or > 0.5) where the pixel is used.
+    lmax : int, optional
+        Band limit of ``S``; default ``4 Nside``, that of the simulator.
+    regularization : float
+        White noise (uK_CMB^2) added to the diagonal of ``N``; 0 (default) adds nothing.  Use it
+        only to rescue a singular covariance, and say so when reporting results.
+    pixwin : bool
+        Include the HEALPix polarization pixel window in ``S`` (the simulator applies it).
+    spectra : callable, optional
+        ``tau -> (scalar, tensor at r = 1)``; default :func:`fgbias.spectra.scalar_tensor`.
+    taus : array_like, optional
+        Optical depths at which ``spectra`` can be evaluated; default the shipped grid.
+
+    Notes
+    -----
+    Factorizations are cached on the instance: the r likelihood at a given tau is set up once
+    and then serves any r grid and any other map with the same covariance
+    (:meth:`r_curves`), which is what makes ensembles cheap.
+    """
+
+    def __init__(
+        self,
+        cmb_map: np.ndarray,
+        covariance: CMBCovariance,
+        mask: np.ndarray,
+        lmax: int | None = None,
+        regularization: float = 0.0,
+        pixwin: bool = True,
+        spectra: SpectraFn | None = None,
+        taus=None,
+    ) -> None:
+        t0 = time.perf_counter()
+        m = np.asarray(cmb_map, dtype=np.float64)
+        if m.ndim != 2 or m.shape[0] != 2:
+            raise MapError(f"the CMB map must have shape (2, npix) = (Q, U), got {m.shape}")
+        nside = nside_of_length(m.shape[1], "CMB map")
+        _check_finite(m, "CMB map")
+        if not isinstance(covariance, CMBCovariance):
+            raise FgbiasError(f"covariance must be a CMBCovariance, got {type(covariance).__name__}")
+        if covariance.npix != m.shape[1]:
+            raise MapError(f"covariance is for Nside {nside_of_length(covariance.npix, 'covariance')} "
+                           f"({covariance.npix} pixels) but the CMB map has Nside {nside} ({m.shape[1]} pixels)")
+        keep = _mask_pixels(mask, m.shape[1], nside)
+        reg = float(regularization)
+        if not (math.isfinite(reg) and reg >= 0):
+            raise FgbiasError(f"regularization must be a finite non-negative variance (uK_CMB^2), got {regularization}")
+
+        self.nside = nside
+        self.pixels = keep
+        self.n = 2 * keep.size
+        self.lmax = lmax
+        self.pixwin = bool(pixwin)
+        self.regularization = reg
+        self._spectra = spectra or (lambda tau: scalar_tensor(tau))
+        self._taus = np.asarray(tau_grid() if taus is None else taus, dtype=float)
+        self.data = np.concatenate([m[0, keep], m[1, keep]])
+        # N of the unmasked pixels: its diagonal always, the dense matrix only when it has
+        # off-diagonal structure (a diagonal N at Nside 16 would be 165 MB of zeros)
+        self.noise_is_diagonal = covariance.kind == "diagonal"
+        if self.noise_is_diagonal:
+            self._noise_dense = None
+            self.noise_diag = _diagonal_noise(covariance, keep) + reg
+        else:
+            self._noise_dense = _dense_noise(covariance, keep)
+            if reg > 0:
+                self._noise_dense[np.diag_indices(self.n)] += reg
+            self.noise_diag = np.diag(self._noise_dense).copy()
+        self.geometry: SignalGeometry = signal_geometry(nside, keep, lmax)
+        self._rfactors: dict[float, _RFactor] = {}
+        self.setup_s = time.perf_counter() - t0
+
+    # --- helpers ---------------------------------------------------------------------------
+    def _check_tau(self, tau: float) -> float:
+        tau = float(tau)
+        i = int(np.argmin(np.abs(self._taus - tau)))
+        if not abs(self._taus[i] - tau) <= 1e-9:
+            raise FgbiasError(f"tau={tau:g} is not on the grid of shipped spectra "
+                              f"({self._taus[0]:g}..{self._taus[-1]:g} in steps of "
+                              f"{(self._taus[-1] - self._taus[0]) / max(1, self._taus.size - 1):g})")
+        return float(self._taus[i])
+
+    def _data_matrix(self, maps) -> np.ndarray:
+        if maps is None:
+            return self.data[:, None]
+        arr = np.asarray(maps, dtype=np.float64)
+        if arr.ndim == 2:
+            arr = arr[None]
+        if arr.ndim != 3 or arr.shape[1] != 2 or arr.shape[2] != 12 * self.nside**2:
+            raise MapError(f"maps must have shape (n_maps, 2, {12 * self.nside ** 2}), got {np.shape(maps)}")
+        _check_finite(arr, "maps")
+        return np.concatenate([arr[:, 0, self.pixels], arr[:, 1, self.pixels]], axis=1).T
+
+    @property
+    def noise(self) -> np.ndarray:
+        """``N`` of the unmasked pixels (n, n) in uK_CMB^2, regularization included."""
+        if self._noise_dense is None:
+            return np.diag(self.noise_diag)
+        return self._noise_dense
+
+    def _add_noise(self, s: np.ndarray) -> np.ndarray:
+        if self._noise_dense is None:
+            s[np.diag_indices(self.n)] += self.noise_diag
+        else:
+            s += self._noise_dense
+        return s
+
+    def total_covariance(self, r: float = 0.0, tau: float = 0.1) -> np.ndarray:
+        """``S(r, tau) + N`` (n, n) in uK_CMB^2."""
+        scalar, tensor = self._spectra(self._check_tau(tau))
+        s = self.geometry.covariance(scalar.ee + r * tensor.ee, scalar.bb + r * tensor.bb, self.pixwin)
+        return self._add_noise(s)
+
+    def log_likelihood(self, r: float = 0.0, tau: float = 0.1, maps=None) -> tuple[np.ndarray, np.ndarray]:
+        """Brute-force ``ln L`` and ``m^T (S+N)^-1 m`` at one (r, tau), by Cholesky.
+
+        Returns arrays of length ``n_maps`` (1 for the instance's own map).
+        """
+        data = self._data_matrix(maps)
+        chol = _cholesky(self.total_covariance(r, tau), f"r={r:g}, tau={tau:g}")
+        z = sla.solve_triangular(chol, data, lower=True, check_finite=False)
+        quad = np.sum(z * z, axis=0)
+        return -0.5 * (quad + _logdet(chol) + self.n * _LN2PI), quad
+
+    def chi2(self, r: float = 0.0, tau: float = 0.1, maps=None) -> np.ndarray:
+        """``m^T (S+N)^-1 m / n`` at (r, tau): 1 +- sqrt(2/n) for a map drawn from ``S + N``."""
+        return self.log_likelihood(r, tau, maps)[1] / self.n
+
+    # --- r -----------------------------------------------------------------------------------
+    def r_factor(self, tau: float = 0.1) -> _RFactor:
+        """The (cached) generalized eigendecomposition of S_tensor against S_scalar + N at tau."""
+        tau = self._check_tau(tau)
+        if tau in self._rfactors:
+            return self._rfactors[tau]
+        fac = self._make_rfactor(tau)
+        self._rfactors = {tau: fac}  # keep one: each holds two n x n matrices
+        return fac
+
+    def _make_rfactor(self, tau: float) -> _RFactor:
+        t0 = time.perf_counter()
+        scalar, tensor = self._spectra(tau)
+        s_scalar, s_tensor = self.geometry.covariances([(scalar.ee, scalar.bb), (tensor.ee, tensor.bb)], self.pixwin)
+        chol = _cholesky(self._add_noise(s_scalar), f"r=0, tau={tau:g}")
+        del s_scalar
+        # K = L^-1 S_t L^-T (LAPACK sygst: one reduction, n^3 flops, lower triangle referenced)
+        # (S_t is symmetric, so its transpose is the same matrix in Fortran order: no copy)
+        k, info = lapack.dsygst(s_tensor.T, chol, itype=1, lower=1, overwrite_a=1)
+        if info != 0:  # pragma: no cover - only on invalid arguments
+            raise RuntimeError(f"LAPACK dsygst failed with info={info}")
+        del s_tensor
+        lam, vecs = sla.eigh(k, lower=True, driver="evd", overwrite_a=True, check_finite=False)
+        return _RFactor(tau, chol, lam, vecs, _logdet(chol), time.perf_counter() - t0)
+
+    def r_curve(self, r_grid=None, tau: float = 0.1, points: int = DEFAULT_R_POINTS) -> LikelihoodCurve:
+        """Exact ln L(r) at fixed tau for the instance's map; see :meth:`r_curves`."""
+        return self.r_curves(None, r_grid, tau, points)[0]
+
+    def r_curves(self, maps=None, r_grid=None, tau: float = 0.1, points: int = DEFAULT_R_POINTS) -> list[LikelihoodCurve]:
+        """Exact ln L(r) at fixed tau, one curve per map, sharing one factorization.
+
+        Parameters
+        ----------
+        maps : ndarray (n_maps, 2, npix), optional
+            Other Q/U maps (uK_CMB) with the same covariance; default the instance's map.
+        r_grid : array_like, optional
+            Explicit grid (dimensionless).  Default: :data:`DEFAULT_R_POINTS` points on
+            ``[0, 0.5]``, doubled in range (same spacing) until the posterior is contained,
+            plus points on ``(r_min, 0)`` where ``S + N`` stays positive definite (for an
+            unbiased maximum-likelihood r at r = 0).  An explicit grid must contain the
+            posterior, else FgbiasError.
+        tau : float
+            Optical depth held fixed (on the shipped grid).
+        points : int
+            Points of the default grid on [0, 0.5] (at least 3; the spacing is kept when the
+            grid is extended).
+        """
+        t0 = time.perf_counter()
+        if int(points) < 3:
+            raise FgbiasError(f"the r grid needs at least 3 points, got {points}")
+        reused = self._check_tau(tau) in self._rfactors
+        fac = self.r_factor(tau)
+        data = self._data_matrix(maps)
+        y2 = fac.project(data) ** 2
+        explicit = r_grid is not None
+        if explicit:
+            grid = np.asarray(r_grid, dtype=float)
+            if grid.ndim != 1 or grid.size < 3 or not np.all(np.isfinite(grid)) or np.any(np.diff(grid) <= 0):
+                raise FgbiasError(f"the r grid must hold >= 3 finite increasing values, got {grid.size} values")
+            if grid[0] <= fac.r_min:
+                raise FgbiasError(f"r={grid[0]:g} makes S + N not positive definite: the r grid must start "
+                                  f"above {fac.r_min:.4g}")
+        t1 = time.perf_counter()
+        curves = []
+        for col in range(y2.shape[1]):
+            yc = y2[:, col:col + 1]
+            if explicit:
+                values = grid
+            else:
+                values = self._auto_r_grid(fac, yc, int(points))
+            lnl, quad = fac.lnl(values, yc)
+            exact = _RExact(fac, yc)
+            curve = LikelihoodCurve("r", values, lnl[0], quad[0], self.n, {"tau": fac.tau}, prior_min=0.0,
+                                    timing={}, exact=exact)
+            if explicit:
+                _require_contained(curve)
+            curves.append(curve)
+        t_eval = time.perf_counter() - t1
+        per_point = t_eval / max(1, sum(c.values.size for c in curves))
+        timing = {"setup_s": float(fac.setup_s), "setup_reused": reused,
+                  "eval_s": float(t_eval), "per_point_s": float(per_point),
+                  "total_s": float(time.perf_counter() - t0)}
+        for c in curves:
+            c.timing.update(timing)
+        return curves
+
+    def _auto_r_grid(self, fac: _RFactor, y2: np.ndarray, points: int) -> np.ndarray:
+        r_max, base = DEFAULT_R_MAX, points
+        step = r_max / (points - 1)
+        while True:
+            pos = np.linspace(0.0, r_max, points)
+            lnl, _ = fac.lnl(pos, y2)
+            if lnl[0, -1] < np.max(lnl) - CONTAINED_DLNL or r_max >= R_EXTEND_LIMIT:
+                break
+            r_max *= 2.0
+            points = int(round(r_max / step)) + 1
+            points = min(points, 64 * base)  # a very wide posterior does not need the fine step
+        # negative side, down to just above r_min (ln L -> -inf there)
+        lo = max(fac.r_min * (1.0 - 1e-6), -r_max)
+        n_neg = int(min(max(50, math.ceil(-lo / step)), base))
+        neg = np.linspace(lo, 0.0, n_neg + 1)[:-1]
+        return np.concatenate([neg, pos])
+
+    # --- tau ---------------------------------------------------------------------------------
+    def tau_curve(self, tau_grid=None, r: float = 0.0) -> LikelihoodCurve:
+        """Exact ln L(tau) at fixed r for the instance's map; see :meth:`tau_curves`."""
+        return self.tau_curves(None, tau_grid, r)[0]
+
+    def tau_curves(self, maps=None, tau_grid=None, r: float = 0.0) -> list[LikelihoodCurve]:
+        """Exact ln L(tau) at fixed r: one Cholesky per tau, shared by all maps.
+
+        Parameters
+        ----------
+        maps : ndarray (n_maps, 2, npix), optional
+            Other Q/U maps (uK_CMB); default the instance's map.
+        tau_grid : array_like, optional
+            Values of the shipped grid (default: all 35, 0.03..0.20).  An explicit grid must
+            contain the posterior, else FgbiasError.
+        r : float
+            Tensor-to-scalar ratio held fixed (>= 0).
+        """
+        t0 = time.perf_counter()
+        r = float(r)
+        if not (math.isfinite(r) and r >= 0):
+            raise FgbiasError(f"the fixed r must be finite and >= 0, got {r}")
+        explicit = tau_grid is not None
+        taus = self._taus if not explicit else np.array([self._check_tau(t) for t in np.atleast_1d(tau_grid)])
+        if taus.size < 3 or np.any(np.diff(taus) <= 0):
+            raise FgbiasError(f"the tau grid must hold >= 3 increasing values, got {taus.size}")
+        data = self._data_matrix(maps)
+        spectra = []
+        for tau in taus:
+            s, t = self._spectra(float(tau))
+            spectra.append((s.ee + r * t.ee, s.bb + r * t.bb))
+        lnl = np.empty((data.shape[1], taus.size))
+        quad = np.empty_like(lnl)
+        for i, s in enumerate(self.geometry.covariances(spectra, self.pixwin, reuse=True)):
+            chol = _cholesky(self._add_noise(s), f"r={r:g}, tau={taus[i]:g}")
+            z = sla.solve_triangular(chol, data, lower=True, check_finite=False)
+            quad[:, i] = np.sum(z * z, axis=0)
+            lnl[:, i] = -0.5 * (quad[:, i] + _logdet(chol) + self.n * _LN2PI)
+        total = time.perf_counter() - t0
+        timing = {"setup_s": 0.0, "eval_s": float(total), "per_point_s": float(total / taus.size), "total_s": float(total)}
+        curves = [LikelihoodCurve("tau", taus, lnl[k], quad[k], self.n, {"r": r}, timing=dict(timing))
+                  for k in range(data.shape[1])]
+        if explicit:
+            for c in curves:
+                _require_contained(c)
+        return curves
+
+    # --- r and tau ---------------------------------------------------------------------------
+    def r_tau_surface(self, r_grid=None, tau_grid=None) -> LikelihoodSurface:
+        """Exact ln L on an (r, tau) grid: one r factorization per tau (the paper did not do this).
+
+        Parameters
+        ----------
+        r_grid : array_like, optional
+            r >= 0; default as many points as the r curve at tau = 0.1 on [0, 1.5 r_5sigma],
+            r_5sigma being where that curve is 12.5 below its maximum.
+        tau_grid : array_like, optional
+            Values of the shipped grid; default the shipped values where the tau likelihood at
+            the r curve's best r is within 12.5 of its maximum (5 sigma), plus one each side.
+        """
+        t0 = time.perf_counter()
+        if r_grid is None or tau_grid is None:
+            ref_tau = 0.1 if np.any(np.abs(self._taus - 0.1) < 1e-9) else float(self._taus[self._taus.size // 2])
+            rc = self.r_curve(tau=ref_tau)
+            if r_grid is None:
+                # up to 1.5 x the r where the 1-D likelihood is 5 sigma (12.5) below its peak,
+                # so the posterior stays contained at the other tau values
+                pos = rc.values >= 0
+                inside = rc.values[pos][rc.lnl[pos] >= np.max(rc.lnl) - 12.5]
+                r_grid = np.linspace(0.0, 1.5 * float(inside[-1]), int(np.sum(pos)))
+            if tau_grid is None:
+                r_best = max(0.0, rc.summary()["ml"])
+                tc = self.tau_curve(r=r_best)
+                near = np.flatnonzero(tc.lnl >= np.max(tc.lnl) - 12.5)
+                lo, hi = max(0, near[0] - 1), min(self._taus.size - 1, near[-1] + 1)
+                tau_grid = self._taus[lo:hi + 1]
+                if tau_grid.size < 3:
+                    tau_grid = self._taus[max(0, lo - 1):min(self._taus.size, hi + 2)]
+        r_grid = np.asarray(r_grid, dtype=float)
+        if r_grid.ndim != 1 or r_grid.size < 3 or np.any(np.diff(r_grid) <= 0) or r_grid[0] < 0:
+            raise FgbiasError("the r grid of a 2-D likelihood must hold >= 3 increasing values >= 0")
+        taus = np.array([self._check_tau(t) for t in np.atleast_1d(tau_grid)])
+        if taus.size < 2 or np.any(np.diff(taus) <= 0):
+            raise FgbiasError(f"the tau grid must hold >= 2 increasing values, got {taus.size}")
+        lnl = np.empty((taus.size, r_grid.size))
+        y = self.data[:, None]
+        for i, tau in enumerate(taus):
+            fac = self._make_rfactor(float(tau))
+            lnl[i] = fac.lnl(r_grid, fac.project(y) ** 2)[0][0]
+            del fac
+        total = time.perf_counter() - t0
+        surf = LikelihoodSurface(r_grid, taus, lnl, self.n,
+                                 timing={"total_s": float(total), "per_tau_s": float(total / taus.size)})
+        return surf
+
+
+class _RExact:
+    """ln L(r) of one map, O(n) per r (picklable, unlike a closure).
+
+    Holds only the eigenvalues, ``ln det A`` and the squared projections (O(n) memory), not the
+    n x n factors, so that curves kept by a caller do not keep the factorization alive.
+    """
+
+    def __init__(self, fac: _RFactor, y2: np.ndarray) -> None:
+        self.fac = _RFactor(fac.tau, np.empty((0, 0)), fac.lam, np.empty((0, 0)), fac.logdet_a, fac.setup_s)
+        self.y2 = y2
+
+    def __call__(self, r: np.ndarray) -> np.ndarray:
+        return self.fac.lnl(r, self.y2)[0][0]
+
+
+def _require_contained(curve: LikelihoodCurve) -> None:
+    s = curve.summary()
+    if not s["contained"]:
+        v = curve.values
+        raise FgbiasError(
+            f"the {curve.param} posterior is not contained in the grid {v[0]:g}..{v[-1]:g} "
+            f"(maximum near {curve.param}={s['ml']:.4g}); widen the grid"
+            + (" (--r-max)" if curve.param == "r" else "")
+        )
+
+
+def _check_finite(arr: np.ndarray, what: str) -> None:
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        idx = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise MapError(f"{what} has {int(bad.sum())} non-finite values (NaN/inf), first at index {idx}: {arr[idx]}")
+
+
+def _mask_pixels(mask, npix: int, nside: int) -> np.ndarray:
+    mk = np.asarray(mask)
+    if mk.ndim == 2 and mk.shape[0] == 1:
+        mk = mk[0]
+    if mk.ndim != 1:
+        raise MapError(f"the mask must be one map of shape (npix,), got {mk.shape}")
+    if mk.size != npix:
+        try:
+            other = f"Nside {nside_of_length(mk.size, 'mask')}"
+        except MapError:
+            other = "no valid Nside"
+        raise MapError(f"the mask has {mk.size} pixels ({other}) but the CMB map has Nside {nside} ({npix} pixels)")
+    if mk.dtype != bool:
+        mk = mk.astype(float)
+        _check_finite(mk, "mask")
+        mk = mk > 0.5
+    keep = np.flatnonzero(mk)
+    if keep.size == 0:
+        raise MapError("the mask keeps no pixel")
+    return keep
+
+
+def _diagonal_noise(cov: CMBCovariance, keep: np.ndarray) -> np.ndarray:
+    var = np.asarray(cov.variance, dtype=float)
+    _check_finite(var, "covariance variance")
+    if np.any(var[:, keep] < 0):
+        i = np.argwhere(var[:, keep] < 0)[0]
+        raise MapError(f"covariance has a negative variance {var[i[0], keep[i[1]]]:g} (Stokes {'QU'[i[0]]}, pixel {keep[i[1]]})")
+    return np.concatenate([var[0, keep], var[1, keep]])
+
+
+def _dense_noise(cov: CMBCovariance, keep: np.ndarray) -> np.ndarray:
+    _diagonal_noise(cov, keep)
+    npix2 = 2 * cov.npix
+    if cov.kind == "pixel2x2":
+        _check_finite(np.asarray(cov.qu_covariance, dtype=float), "covariance qu_covariance")
+    if cov.kind == "patch":
+        for k, (index, mat) in enumerate(cov.blocks):
+            idx, mm = np.asarray(index), np.asarray(mat, dtype=float)
+            if idx.ndim != 1 or not np.issubdtype(idx.dtype, np.integer):
+                raise MapError(f"covariance block {k}: index must be a 1-D integer array, got shape {idx.shape}")
+            if mm.shape != (idx.size, idx.size):
+                raise MapError(f"covariance block {k} has shape {mm.shape}, expected ({idx.size}, {idx.size}) for its index")
+            if idx.size and (idx.min() < 0 or idx.max() >= npix2):
+                raise MapError(f"covariance block {k} indexes position {int(idx.max())} outside 0..{npix2 - 1}")
+            _check_finite(mm, f"covariance block {k}")
+    dense = cov.dense(keep)
+    asym = np.abs(dense - dense.T)
+    top = float(np.max(np.abs(dense))) if dense.size else 0.0
+    if asym.size and float(asym.max()) > _SYMMETRY_RTOL * max(top, 1e-300):
+        i, j = np.unravel_index(int(np.argmax(asym)), asym.shape)
+        raise MapError(f"the CMB covariance is not symmetric: N[{i},{j}] = {dense[i, j]:g} but N[{j},{i}] = {dense[j, i]:g}")
+    return np.ascontiguousarray(0.5 * (dense + dense.T))

@@ -1,0 +1,126 @@
+"""``fgbias likelihood``: outputs and one-line errors with exit status 2."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fgbias.io import write_map
+from fgbias.likelihood import PixelLikelihood
+from fgbias.products import CMBCovariance, write_cmb_mean, write_covariance
+from fgbias.sky.mask import p06like_mask
+
+from .helpers import diagonal_cov, white_noise_ensemble
+
+NSIDE = 4
+SIGMA = 0.05
+
+
+def _sepdir(root: Path, cmb=None, cov=None, mask=None) -> Path:
+    d = root
+    d.mkdir(parents=True, exist_ok=True)
+    cmb = white_noise_ensemble(NSIDE, 0.1, SIGMA, 1, seed=21)[0] if cmb is None else cmb
+    write_cmb_mean(d / "cmb_mean.fits", cmb)
+    write_covariance(d / "cmb_cov.h5", diagonal_cov(NSIDE, SIGMA) if cov is None else cov)
+    mk = p06like_mask(NSIDE) if mask is None else mask
+    write_map(d / "mask.fits", np.asarray(mk, float)[None], unit="dimensionless", names=("MASK",))
+    return d
+
+
+def _run(argv, capsys):
+    from fgbias.cli import main
+
+    code = main([str(a) for a in argv])
+    return code, capsys.readouterr()
+
+
+def _read_csv(path: Path):
+    lines = [ln for ln in path.read_text().splitlines() if not ln.startswith("#")]
+    rows = list(csv.reader(lines))
+    return rows[0], np.array(rows[1:], dtype=float)
+
+
+def test_r_and_tau_outputs(tmp_path, capsys):
+    sep = _sepdir(tmp_path / "sep")
+    code, io = _run(["likelihood", sep, "--param", "r", "--out", tmp_path / "r"], capsys)
+    assert code == 0, io.err
+    header, grid = _read_csv(tmp_path / "r" / "r_grid.csv")
+    assert header == ["r", "lnL", "posterior"]
+    summary = json.loads((tmp_path / "r" / "r_summary.json").read_text())
+    assert (tmp_path / "r" / "r_likelihood.png").stat().st_size > 1000
+    # the file agrees with the Python API on the same inputs
+    cmb = white_noise_ensemble(NSIDE, 0.1, SIGMA, 1, seed=21)[0]
+    ref = PixelLikelihood(cmb, diagonal_cov(NSIDE, SIGMA), p06like_mask(NSIDE)).r_curve().summary()
+    for key in ("mean", "sigma", "upper95", "ml"):
+        assert summary[key] == pytest.approx(ref[key], rel=1e-9, abs=1e-12)
+    assert grid.shape[0] >= 1000 and np.all(grid[grid[:, 0] < 0, 2] == 0)
+    assert abs(np.trapezoid(grid[:, 2], grid[:, 0]) - 1) < 1e-3
+    assert summary["inputs"]["n"] == 2 * int(p06like_mask(NSIDE).sum())
+    assert "wrote" in io.out and "r <" in io.out
+
+    code, io = _run(["likelihood", sep, "--param", "tau", "--r", "0.1", "--out", tmp_path / "tau"], capsys)
+    assert code == 0, io.err
+    header, grid = _read_csv(tmp_path / "tau" / "tau_grid.csv")
+    assert header == ["tau", "lnL", "posterior"] and grid.shape[0] == 35
+    s = json.loads((tmp_path / "tau" / "tau_summary.json").read_text())
+    assert s["fixed"] == {"r": 0.1} and 0.03 < s["mean"] < 0.2
+
+
+def test_two_dimensional_output(tmp_path, capsys):
+    sep = _sepdir(tmp_path / "sep")
+    code, io = _run(["likelihood", sep, "--param", "r,tau", "--out", tmp_path / "rt", "--points", "201"], capsys)
+    assert code == 0, io.err
+    header, grid = _read_csv(tmp_path / "rt" / "r_tau_grid.csv")
+    assert header == ["r", "tau", "lnL", "posterior"]
+    s = json.loads((tmp_path / "rt" / "r_tau_summary.json").read_text())
+    assert set(s) >= {"r", "tau", "correlation"}
+    assert (tmp_path / "rt" / "r_tau_likelihood.png").exists()
+
+
+def _bad_cases(tmp_path):
+    npix = 12 * NSIDE**2
+    cmb = white_noise_ensemble(NSIDE, 0.1, SIGMA, 1, seed=21)[0]
+    nan = cmb.copy()
+    nan[1, 5] = np.nan
+    asym = np.eye(2 * npix) * SIGMA**2
+    asym[0, 1] = 1e-4
+    return {
+        "wrong shape": (dict(cov=CMBCovariance("diagonal", np.full((2, 12 * 8**2), SIGMA**2))), [], "covariance is for Nside 8"),
+        "not symmetric": (dict(cov=CMBCovariance("patch", np.full((2, npix), SIGMA**2), blocks=[(np.arange(2 * npix), asym)])), [], "not symmetric"),
+        "nside mismatch": (dict(mask=np.ones(12 * 8**2)), [], "mask has 768 pixels"),
+        "nan": (dict(cmb=nan), [], "non-finite"),
+        "grid excludes": (dict(cmb=white_noise_ensemble(NSIDE, 2.0, SIGMA, 1, seed=22)[0]), ["--r-max", "0.05"], "not contained"),
+        "tau off grid": ({}, ["--tau", "0.123"], "tau=0.123 is not on the grid"),
+        "bad param": ({}, ["--param", "n_s"], "unknown --param"),
+    }
+
+
+@pytest.mark.parametrize("case", ["wrong shape", "not symmetric", "nside mismatch", "nan", "grid excludes", "tau off grid", "bad param"])
+def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, case):
+    kwargs, extra, match = _bad_cases(tmp_path)[case]
+    sep = _sepdir(tmp_path / "sep", **kwargs)
+    argv = ["likelihood", sep, "--out", tmp_path / "out", *extra]
+    if "--param" not in extra:
+        argv += ["--param", "r"]
+    code, io = _run(argv, capsys)
+    assert code == 2
+    lines = io.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("fgbias: error:")
+    assert match in lines[0], lines[0]
+    assert not (tmp_path / "out").exists()  # nothing half-written
+
+
+def test_existing_output_is_kept(tmp_path, capsys):
+    sep = _sepdir(tmp_path / "sep")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("x")
+    code, io = _run(["likelihood", sep, "--param", "tau", "--out", out], capsys)
+    assert code == 2 and "already exists" in io.err
+    assert (out / "keep.txt").exists()
+    code, io = _run(["likelihood", sep, "--param", "tau", "--out", out, "--overwrite"], capsys)
+    assert code == 0 and (out / "tau_summary.json").exists() and not (out / "keep.txt").exists()

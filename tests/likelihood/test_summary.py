@@ -1,0 +1,85 @@
+"""Summaries of likelihood curves against analytic distributions (scipy.stats)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from fgbias.errors import FgbiasError
+from fgbias.likelihood import LikelihoodCurve, LikelihoodSurface, bias_sigma
+
+
+def _gauss_curve(param, mu, sd, grid, prior_min=-np.inf, exact=False):
+    f = lambda x: -0.5 * ((np.asarray(x) - mu) / sd) ** 2  # noqa: E731
+    return LikelihoodCurve(param, grid, f(grid), np.zeros(grid.size), 100, {}, prior_min=prior_min,
+                           exact=f if exact else None)
+
+
+def test_gaussian_tau_curve_on_a_coarse_grid():
+    # tau-like: 35 points of step 0.005, sigma 0.012: the spline summaries must match the
+    # Gaussian to well below the grid step (tolerances 1e-5, i.e. < 1e-3 sigma)
+    grid = np.linspace(0.03, 0.2, 35)
+    c = _gauss_curve("tau", 0.1, 0.012, grid)
+    s = c.summary()
+    assert abs(s["mean"] - 0.1) < 1e-5 and abs(s["sigma"] - 0.012) < 1e-5
+    assert abs(s["ml"] - 0.1) < 1e-6
+    lo, hi = stats.norm.ppf([0.16, 0.84], 0.1, 0.012)
+    assert np.allclose(s["interval68"], [lo, hi], atol=1e-5)
+    assert np.allclose(s["lr_interval68"], [0.1 - 0.012, 0.1 + 0.012], atol=1e-6)
+    assert np.allclose(s["lr_interval95"], [0.1 - 0.024, 0.1 + 0.024], atol=1e-6)
+    assert s["contained"] and s["lr_intervals_closed"]
+    assert abs(np.trapezoid(c.posterior(), grid) - 1) < 2e-3  # trapezoid on the coarse grid
+
+
+def test_r_curve_with_flat_prior_is_a_truncated_gaussian():
+    # ML at r = 0.01 with sigma 0.02 and the prior r >= 0: the posterior is a truncated normal
+    mu, sd = 0.01, 0.02
+    grid = np.concatenate([np.linspace(-0.03, 0, 60, endpoint=False), np.linspace(0, 0.5, 1001)])
+    c = _gauss_curve("r", mu, sd, grid, prior_min=0.0, exact=True)
+    s = c.summary()
+    ref = stats.truncnorm((0 - mu) / sd, np.inf, loc=mu, scale=sd)
+    assert abs(s["mean"] - ref.mean()) < 1e-6
+    assert abs(s["sigma"] - ref.std()) < 1e-6
+    assert abs(s["upper95"] - ref.ppf(0.95)) < 1e-5
+    assert np.allclose(s["interval68"], ref.ppf([0.16, 0.84]), atol=1e-5)
+    assert abs(s["ml"] - mu) < 1e-8  # the ML is not restricted by the prior
+    assert abs(s["detection_sigma"] - mu / sd) < 1e-6
+    assert np.all(c.posterior()[grid < 0] == 0)
+
+
+def test_ml_below_zero_and_detection():
+    grid = np.concatenate([np.linspace(-0.05, 0, 100, endpoint=False), np.linspace(0, 0.5, 1001)])
+    s = _gauss_curve("r", -0.01, 0.02, grid, prior_min=0.0, exact=True).summary()
+    assert abs(s["ml"] + 0.01) < 1e-8 and s["detection_sigma"] == 0.0
+    s = _gauss_curve("r", 0.09, 0.03, grid, prior_min=0.0, exact=True).summary()
+    assert abs(s["detection_sigma"] - 3.0) < 1e-6
+    assert s["lr_interval95"][0] > 0  # a 2-sigma detection: the LR interval excludes 0
+
+
+def test_uncontained_posterior_is_flagged():
+    s = _gauss_curve("tau", 0.19, 0.02, np.linspace(0.03, 0.2, 35)).summary()
+    assert not s["contained"] and not s["lr_intervals_closed"]
+
+
+def test_bias_sigma_is_the_paper_definition():
+    grid = np.linspace(0.03, 0.2, 35)
+    base = _gauss_curve("tau", 0.1, 0.01, grid)
+    test = _gauss_curve("tau", 0.12, 0.015, grid)  # 5.3 sigma from the grid edge: untruncated
+    assert abs(bias_sigma(test, base) - (0.12 - 0.1) / 0.015) < 1e-4
+    assert bias_sigma({"mean": 0.17, "sigma": 0.05}, {"mean": 0.02, "sigma": 0.01}) == pytest.approx(3.0)
+    with pytest.raises(FgbiasError, match="sigma must be positive"):
+        bias_sigma({"mean": 0.1, "sigma": 0.0}, {"mean": 0.0})
+
+
+def test_surface_marginals_of_a_correlated_gaussian():
+    # 2-D Gaussian in (r, tau), correlation 0.5: marginals and correlation recovered
+    r = np.linspace(0, 0.4, 201)
+    tau = np.linspace(0.03, 0.2, 35)
+    mr, sr, mt, st, rho = 0.15, 0.03, 0.1, 0.01, 0.5
+    x, y = (r[None, :] - mr) / sr, (tau[:, None] - mt) / st
+    lnl = -0.5 * (x**2 - 2 * rho * x * y + y**2) / (1 - rho**2)
+    s = LikelihoodSurface(r, tau, lnl, 10).summary()
+    assert abs(s["r"]["mean"] - mr) < 1e-4 and abs(s["r"]["sigma"] - sr) < 1e-4
+    assert abs(s["tau"]["mean"] - mt) < 1e-5 and abs(s["tau"]["sigma"] - st) < 1e-5
+    assert abs(s["correlation"] - rho) < 1e-3

@@ -1,0 +1,153 @@
+"""The paper study end to end (issue 5): quick run, executors, resume, corrupted cache, bad input."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from fgbias.cli import main
+from fgbias.config import CASE_ORDER
+from fgbias.study.paper import StudyConfig, build_tasks, run_paper
+
+# A small study for the executor tests: Nside 4 keeps each task well under a second.
+SMALL = dict(cases=("1", "C"), nside=4, samples=100, quick=True)  # = what `--quick --cases 1,C --nside 4` gives
+
+
+def _digest_results(out: Path) -> dict[str, str]:
+    """sha256 of every result file in the cache (``_result.json`` holds timings, so it is left out)."""
+    out_map = {}
+    for p in sorted((out / "cache").rglob("*")):
+        if p.is_file() and p.name != "_result.json":
+            out_map[str(p.relative_to(out / "cache"))] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return out_map
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("quick") / "paper"
+    t0 = time.perf_counter()
+    rc = main(["paper", "--quick", "--out", str(out), "--no-progress"])
+    return out, rc, time.perf_counter() - t0
+
+
+def test_quick_end_to_end(quick_run):
+    out, rc, wall = quick_run
+    assert rc == 0
+    rows = json.loads((out / "table.json").read_text())
+    # all 14 cases for both input r, with finite numbers in every cell we report
+    assert {(r["case"], r["r_input"]) for r in rows} == {(c, r) for c in CASE_ORDER for r in (0.0, 0.1)}
+    for row in rows:
+        for key in ("r_mean", "r_sigma", "r_upper95", "tau_mean", "tau_sigma"):
+            assert math.isfinite(row[key]), (row["case"], key)
+        if row["baseline"] is not None:
+            assert math.isfinite(row["r_bias_sigma"]) and math.isfinite(row["tau_bias_sigma"])
+        else:
+            assert row["r_bias_sigma"] is None
+        assert "paper_r_mean" in row and "paper_tau_mean" in row
+    # the paper's numbers stand beside ours
+    by = {(r["case"], r["r_input"]): r for r in rows}
+    assert by[("H", 0.1)]["paper_r_mean"] == 0.224 and by[("1", 0.0)]["paper_r_upper95"] == 0.03
+    for name in ("table.md", "table.csv", "report.html", "provenance.json"):
+        assert (out / name).is_file()
+    figs = sorted(p.name for p in (out / "figures").glob("*.png"))
+    assert len(figs) == 7, figs
+    html = (out / "report.html").read_text()
+    assert html.count("data:image/png;base64,") == len(figs)
+    # each case's intermediate products in its own folder
+    for c in CASE_ORDER:
+        d = out / "cases" / c / "r0.1_real0"
+        assert (d / "simulation" / "sim" / "maps").is_dir() and (d / "separation" / "separation" / "cmb_mean.fits").is_file()
+
+
+def test_quick_rerun_reuses_everything(quick_run):
+    out, _, _ = quick_run
+    before = (out / "table.json").read_text()
+    res = run_paper(out, StudyConfig(nside=8, samples=100, quick=True), progress=False)
+    assert all(s["computed"] == 0 for s in res["timings"]["stages"].values())
+    assert (out / "table.json").read_text() == before
+
+
+def test_dask_local_cluster_identical(tmp_path):
+    local = tmp_path / "local"
+    dask_out = tmp_path / "dask"
+    run_paper(local, StudyConfig(**SMALL), executor="local", workers=2, progress=False)
+    run_paper(dask_out, StudyConfig(**SMALL), executor="dask", workers=2, progress=False)
+    assert _digest_results(local) == _digest_results(dask_out)
+    assert (local / "table.json").read_text() == (dask_out / "table.json").read_text()
+
+
+def test_killed_run_resumes_without_recomputing(tmp_path):
+    ref = tmp_path / "ref"
+    run_paper(ref, StudyConfig(**SMALL), executor="serial", progress=False)
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "fgbias", "paper", "--out", str(out), "--cases", "1,C", "--nside", "4", "--quick",
+           "--executor", "serial", "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    n_tasks = len(build_tasks(StudyConfig(**SMALL))[0])
+    deadline = time.time() + 120
+    done = 0
+    while time.time() < deadline:
+        entries = [p for p in (out / "cache").glob("*") if (p / "_result.json").is_file()] if (out / "cache").is_dir() else []
+        done = len(entries)
+        if done >= 3:
+            break
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert 3 <= done < n_tasks, f"kill came too late or too early ({done} of {n_tasks} done)"
+    finished = {p.name for p in (out / "cache").glob("*") if (p / "_result.json").is_file()}
+    res = run_paper(out, StudyConfig(**SMALL), executor="serial", progress=False)
+    computed = sum(s["computed"] for s in res["timings"]["stages"].values())
+    assert computed == n_tasks - len(finished)
+    assert _digest_results(out) == _digest_results(ref)
+    assert (out / "table.json").read_text() == (ref / "table.json").read_text()
+
+
+def test_corrupted_cache_entry_is_recomputed(tmp_path):
+    out = tmp_path / "c"
+    run_paper(out, StudyConfig(**SMALL), executor="serial", progress=False)
+    before = _digest_results(out)
+    csvs = sorted((out / "cache").glob("*/likelihood/r_grid.csv"))
+    victim = csvs[0]
+    victim.write_text(victim.read_text()[:100])  # truncated: a partial write
+    partial = sorted((out / "cache").glob("*/separation/cmb_cov.h5"))[0].parent.parent / "_result.json"
+    partial.unlink()  # an entry without its record is an unfinished one
+    res = run_paper(out, StudyConfig(**SMALL), executor="serial", progress=False)
+    assert sum(s["computed"] for s in res["timings"]["stages"].values()) == 2
+    assert _digest_results(out) == before
+
+
+def _run_cli(args, capsys):
+    rc = main(args)
+    err = capsys.readouterr().err
+    return rc, err
+
+
+def test_bad_input(tmp_path, capsys):
+    rc, err = _run_cli(["paper", "--out", str(tmp_path / "a"), "--cases", "1,Z", "--quick"], capsys)
+    assert rc == 2 and "unknown test id 'Z'" in err and "Traceback" not in err
+    assert not (tmp_path / "a").exists()
+    rc, err = _run_cli(["paper", "--out", str(tmp_path / "b"), "--realizations", "0", "--quick"], capsys)
+    assert rc == 2 and "--realizations" in err and "0" in err
+    assert not (tmp_path / "b").exists()
+    # another study's results: refused, and left as they were
+    other = tmp_path / "other"
+    run_paper(other, StudyConfig(**SMALL), executor="serial", progress=False)
+    before = _digest_results(other)
+    rc, err = _run_cli(["paper", "--out", str(other), "--quick"], capsys)
+    assert rc == 2 and "another study" in err
+    assert _digest_results(other) == before
+    # an unreachable scheduler: refused in one line, and nothing already computed is lost
+    rc, err = _run_cli(["paper", "--out", str(other), "--cases", "1,C", "--nside", "4", "--quick", "--realizations", "2",
+                        "--scheduler", "tcp://127.0.0.1:1", "--no-progress"], capsys)
+    assert rc == 2 and "cannot reach Dask scheduler at tcp://127.0.0.1:1" in err
+    assert before.items() <= _digest_results(other).items()
