@@ -1,0 +1,97 @@
+"""``fgbias separate``: component separation of a simulation folder or a data TOML.
+
+The lead's CLI registers :func:`separate_cmd` as ``app.command("separate")``; every user error is
+raised as a :class:`fgbias.errors.FgbiasError` with a one-line message.
+
+Where the model comes from, in order: ``--case ID`` (an embedded test id or a case TOML); else
+for a simulation folder its ``config.resolved.toml`` (the case it was simulated with, so the
+separation uses that case's model); else for a data TOML its ``[model]`` table.
+``--nside-beta`` and ``--qu-common/--no-qu-common`` then override the model.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from pydantic import ValidationError
+
+from fgbias.config import ModelConfig, _format_validation_error, case_from_dict, get_case, load_toml
+from fgbias.errors import ConfigError
+
+
+def _model_from_source(source: Path) -> tuple[ModelConfig, str]:
+    if source.is_dir():
+        cfg = source / "config.resolved.toml"
+        if not cfg.is_file():
+            raise ConfigError(f"{source} has no config.resolved.toml to take the model from; give --case ID")
+        data = load_toml(cfg)
+        data.pop("run", None)
+        return case_from_dict(data, str(cfg)).model, str(cfg)
+    if source.suffix == ".toml" and source.is_file():
+        data = load_toml(source)
+        if "model" not in data:
+            raise ConfigError(f"data file {source} has no [model] table; give --case ID")
+        return validate_model(data["model"], f"[model] of {source}"), f"[model] of {source}"
+    raise ConfigError(f"not a simulation folder or data TOML: {source}")
+
+
+def validate_model(data: dict, source: str) -> ModelConfig:
+    """A :class:`ModelConfig` from a dict, with pydantic's error as a one-line ConfigError."""
+    try:
+        return ModelConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_format_validation_error(exc, source)) from None
+
+
+def resolve_model(source: Path, case: str | None, nside_beta: int | None, qu_common: bool | None) -> tuple[ModelConfig, str]:
+    """The model to separate with, and a description of where it came from."""
+    if case is not None:
+        model, origin = get_case(case).model, f"case {case}"
+    else:
+        model, origin = _model_from_source(source)
+    overrides = {}
+    if nside_beta is not None:
+        overrides["nside_beta"] = nside_beta
+    if qu_common is not None:
+        overrides["qu_common"] = qu_common
+    if overrides:
+        model = validate_model({**model.model_dump(), **overrides}, "command-line options")
+        origin += " with " + ", ".join(f"{k} = {v}" for k, v in overrides.items())
+    return model, origin
+
+
+def separate_cmd(
+    source: Annotated[Path, typer.Argument(help="simulation folder (fgbias simulate) or data TOML", show_default=False)],
+    out: Annotated[Path, typer.Option("--out", help="output folder (must not exist)", show_default=False)],
+    case: Annotated[Optional[str], typer.Option("--case", help="take the model from this test id or case TOML")] = None,
+    sampler: Annotated[str, typer.Option("--sampler", help="exact (grid quadrature + independent draws) or gibbs")] = "exact",
+    samples: Annotated[int, typer.Option("--samples", help="posterior draws (exact; 0 for none) or kept Gibbs iterations per chain")] = 1000,
+    seed: Annotated[int, typer.Option("--seed", help="seed of the sampler's random stream")] = 0,
+    chains: Annotated[int, typer.Option("--chains", help="Gibbs chains")] = 4,
+    burn_in: Annotated[Optional[int], typer.Option("--burn-in", help="Gibbs iterations discarded per chain (default samples/4)")] = None,
+    nside_beta: Annotated[Optional[int], typer.Option("--nside-beta", help="Nside of the spectral-parameter patches")] = None,
+    qu_common: Annotated[Optional[bool], typer.Option("--qu-common/--no-qu-common", help="one set of indices for Q and U")] = None,
+    progress: Annotated[bool, typer.Option("--progress", help="show a progress bar (gibbs)")] = False,
+) -> None:
+    """Bayesian parametric component separation: CMB mean map and covariance, spectral indices."""
+    from fgbias.atomic import atomic_directory
+    from fgbias.io import provenance
+    from fgbias.observation import read_observation
+    from fgbias.separation.pipeline import separate
+    from fgbias.separation.result import write_separation
+
+    model, origin = resolve_model(source, case, nside_beta, qu_common)
+    obs = read_observation(source)
+    result = separate(obs, model, sampler=sampler, n_samples=samples, seed=seed, n_chains=chains,
+                      burn_in=burn_in, progress=progress)
+    extra = {"source": str(source), "model_from": origin, "resolved_model": model.model_dump(mode="json"),
+             "provenance": provenance()}
+    with atomic_directory(out, overwrite=False) as tmp:
+        write_separation(result, tmp, extra_json=extra)
+    t = result.timings
+    typer.echo(f"wrote {out}: {result.sampler} sampler, {result.geometry.n_units} units "
+               f"(Nside_beta {result.geometry.nside_beta}, Q/U {'common' if result.geometry.qu_common else 'independent'}), "
+               f"covariance {result.cmb.covariance.kind}, mean chi2/unit {float(result.chi2.mean()):.2f} "
+               f"(expected ~{result.n_data_per_unit}), {t['total_s']:.1f} s")

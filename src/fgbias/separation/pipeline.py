@@ -1,0 +1,221 @@
+"""``separate``: observation + model -> :class:`SeparationResult` (either sampler).
+
+Random numbers: the exact sampler's draws use ``fgbias.seeds.stream(seed, "separation", 0)``;
+Gibbs chain ``c`` uses ``stream(seed, "gibbs", 0, c)``.  The exact sampler's means, covariances,
+chi2 and evidence do not depend on the seed at all.
+
+With ``sampler='gibbs'`` the CMB mean and covariance, the spectral parameters' moments and chi2
+are Monte-Carlo estimates from the chains (after burn-in); the log evidence, which a Gibbs chain
+cannot estimate, is still computed by quadrature on the exact sampler's grid (when the model has
+at most three free parameters per unit; NaN otherwise).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from fgbias.config import ModelConfig
+from fgbias.errors import ConfigError
+from fgbias.observation import Observation
+from fgbias.products import CMBCovariance, CMBProduct
+from fgbias.seeds import stream
+from fgbias.separation import exact as E
+from fgbias.separation import gibbs as Gb
+from fgbias.separation.model import MAX_EXACT_DIM, Geometry, SeparationModel, build_model, make_geometry, unit_data
+from fgbias.separation.result import Samples, SeparationResult
+
+SAMPLERS = ("exact", "gibbs")
+
+
+def _check_args(sampler: str, n_samples: int, n_chains: int, burn_in: int | None, seed: int) -> None:
+    if sampler not in SAMPLERS:
+        raise ConfigError(f"unknown sampler {sampler!r}: choose exact or gibbs")
+    if not isinstance(n_samples, (int, np.integer)) or n_samples < (0 if sampler == "exact" else 1):
+        raise ConfigError(f"number of samples must be a {'non-negative' if sampler == 'exact' else 'positive'} integer, got {n_samples}")
+    if sampler == "gibbs" and (not isinstance(n_chains, (int, np.integer)) or n_chains < 1):
+        raise ConfigError(f"number of chains must be a positive integer, got {n_chains}")
+    if burn_in is not None and (not isinstance(burn_in, (int, np.integer)) or burn_in < 0):
+        raise ConfigError(f"burn-in must be a non-negative integer, got {burn_in}")
+    if not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ConfigError(f"seed must be a non-negative integer, got {seed}")
+
+
+def _to_vector(geom: Geometry, per_unit: np.ndarray) -> np.ndarray:
+    """Per-unit element values (..., U, P) scattered into CMB vectors (..., 2 npix)."""
+    out = np.empty(per_unit.shape[:-2] + (2 * geom.npix,), dtype=per_unit.dtype)
+    out[..., geom.elem_index] = per_unit
+    return out
+
+
+def _covariance(geom: Geometry, cov: np.ndarray) -> CMBCovariance:
+    """The CMB covariance with its block structure from per-unit blocks (U, P, P)."""
+    var = _to_vector(geom, np.diagonal(cov, axis1=1, axis2=2).copy()).reshape(2, geom.npix)
+    kind = geom.cov_kind
+    if kind == "diagonal":
+        return CMBCovariance("diagonal", var)
+    if kind == "pixel2x2":
+        qu = np.empty(geom.npix)
+        qu[geom.patch_pixels[:, 0]] = cov[:, 0, 1]
+        return CMBCovariance("pixel2x2", var, qu_covariance=qu)
+    blocks = [(geom.elem_index[u].astype(np.int64), cov[u]) for u in range(geom.n_units)]
+    return CMBCovariance("patch", var, blocks=blocks)
+
+
+def _param_names(sm: SeparationModel, geom: Geometry) -> list[tuple[str, int, int]]:
+    """Output parameter names with (free-parameter index, Stokes index or -1)."""
+    out = []
+    for j, name in enumerate(sm.free_names):
+        if geom.qu_common:
+            out.append((name, j, -1))
+        else:
+            out += [(f"{name}_Q", j, 0), (f"{name}_U", j, 1)]
+    return out
+
+
+def _per_patch(geom: Geometry, per_unit: np.ndarray, stokes: int) -> np.ndarray:
+    """Values of the units of one Stokes parameter (or all, when common) in patch order (..., n_patch)."""
+    if geom.qu_common:
+        return per_unit
+    return per_unit[..., stokes * geom.n_patch:(stokes + 1) * geom.n_patch]
+
+
+def _samples(sm: SeparationModel, geom: Geometry, sampler: str, theta: np.ndarray, cmb: np.ndarray,
+             chi2: np.ndarray) -> Samples:
+    """Map-layout samples from unit-layout arrays theta (C, S, U, D), cmb (C, S, U, P), chi2 (C, S, U)."""
+    beta, units = {}, {}
+    for name, j, st in _param_names(sm, geom):
+        beta[name] = np.ascontiguousarray(_per_patch(geom, theta[..., j], st), dtype=np.float32)
+        units[name] = sm.free_units[j]
+    cmb_maps = _to_vector(geom, cmb.astype(np.float32)).reshape(cmb.shape[:2] + (2, geom.npix))
+    units.update(cmb="uK_CMB", chi2="dimensionless")
+    return Samples(sampler, cmb_maps, beta, chi2.astype(np.float32), units)
+
+
+def _beta_maps(sm: SeparationModel, geom: Geometry, mean: np.ndarray, var: np.ndarray):
+    bm, bs, units = {}, {}, {}
+    for name, j, st in _param_names(sm, geom):
+        bm[name] = _per_patch(geom, mean[:, j], st)[geom.patch_of_pixel]
+        bs[name] = np.sqrt(np.maximum(_per_patch(geom, var[:, j], st), 0.0))[geom.patch_of_pixel]
+        units[name] = sm.free_units[j]
+    return bm, bs, units
+
+
+def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_samples: int = 1000, seed: int = 0,
+             n_chains: int = 4, burn_in: int | None = None, progress: bool = False,
+             grid: E.GridSettings | None = None) -> SeparationResult:
+    """Bayesian parametric component separation of ``obs`` with ``model``.
+
+    Parameters
+    ----------
+    obs : Observation
+        Q/U maps (uK_CMB) and white-noise sigma per channel.
+    model : ModelConfig
+        Components, SEDs, priors (floats are fixed), channels, ``qu_common``, ``nside_beta``.
+    sampler : {'exact', 'gibbs'}
+        ``'exact'``: grid quadrature (moments) plus ``n_samples`` independent draws
+        (0 for none); ``'gibbs'``: ``n_chains`` chains of ``burn_in + n_samples`` iterations.
+    n_samples : int
+    seed : int
+    n_chains : int
+        Gibbs chains (the exact sampler's draws form one "chain").
+    burn_in : int, optional
+        Gibbs iterations discarded per chain (default ``n_samples // 4``).
+    progress : bool
+        Show a progress bar (Gibbs).
+    grid : GridSettings, optional
+        Override the exact sampler's grid (default :data:`fgbias.separation.exact.DEFAULT_GRIDS`).
+
+    Returns
+    -------
+    SeparationResult
+
+    Raises
+    ------
+    FgbiasError
+        (ConfigError / MapError) for bad input, with a one-line message naming the value.
+    """
+    _check_args(sampler, n_samples, n_chains, burn_in, seed)
+    t_start = time.perf_counter()
+    sm, obs_sel = build_model(model, obs, sampler)
+    geom = make_geometry(obs_sel.nside, model.nside_beta, model.qu_common)
+    d, w = unit_data(obs_sel, geom)
+    data = E.UnitData.build(d, w)
+    t_setup = time.perf_counter() - t_start
+    timings = {"setup_s": t_setup}
+    diagnostics: dict = {}
+    grid_info: dict = {"free_parameters_per_unit": sm.n_dim}
+    settings = {"sampler": sampler, "n_samples": int(n_samples), "seed": int(seed)}
+    post = None
+    if sampler == "exact" or sm.n_dim <= MAX_EXACT_DIM:
+        t0 = time.perf_counter()
+        post = E.run_exact(sm, data, grid)
+        timings["exact_moments_s"] = time.perf_counter() - t0
+        s = post.settings
+        grid_info.update(n_coarse=s.n_coarse, n_fine=s.n_fine, delta_lnp=s.delta, shrink=s.shrink,
+                         max_levels=s.max_levels, check_tol=s.check_tol, max_doublings=s.max_doublings,
+                         nodes_evaluated=post.n_nodes,
+                         final_grid_sizes={str(g.n): int(g.index.size) for g in post.grids},
+                         refinement_levels=np.bincount(post.levels).tolist(),
+                         resolution_doublings=np.bincount(post.doublings).tolist())
+        diagnostics["grid_check_max"] = float(np.max(post.check)) if post.check.size else 0.0
+        diagnostics["grid_check_units_above_tol"] = int(np.sum(post.check > post.settings.check_tol))
+        diagnostics["log_evidence_method"] = "quadrature on the exact sampler's grid"
+    if sampler == "exact":
+        mean_u, cov_u = post.cmb_mean, post.cmb_cov
+        beta_mean, beta_var = post.beta_mean, np.diagonal(post.beta_cov, axis1=1, axis2=2)
+        chi2, log_z = post.chi2_mean, post.log_evidence
+        samples = None
+        if n_samples > 0:
+            t0 = time.perf_counter()
+            rng = stream(seed, "separation", 0)
+            theta, amps, chi2s = E.draw_exact(sm, data, post, int(n_samples), rng)
+            # (U, S, ...) -> (1 chain, S, U, ...)
+            samples = _samples(sm, geom, "exact", np.moveaxis(theta, 1, 0)[None], np.moveaxis(amps[-1], 1, 0)[None],
+                               np.moveaxis(chi2s, 1, 0)[None])
+            timings["exact_draws_s"] = time.perf_counter() - t0
+            timings["exact_draws_per_s"] = n_samples / timings["exact_draws_s"]
+        diagnostics["draws"] = "independent (inversion on the grid, then the Gaussian amplitudes)"
+    else:
+        settings.update(n_chains=int(n_chains), burn_in=int(n_samples // 4 if burn_in is None else burn_in))
+        ch = Gb.run_gibbs(sm, d, w, int(n_samples), seed, int(n_chains), burn_in, progress)
+        timings["gibbs_s"] = ch.wall_s
+        timings["gibbs_iterations_per_s"] = ch.iterations_per_s
+        cm = ch.cmb.astype(np.float64)  # (C, S, U, P)
+        flat = cm.reshape(-1, cm.shape[2], cm.shape[3])
+        mean_u = flat.mean(axis=0)
+        dev = flat - mean_u
+        cov_u = np.einsum("sup,suq->upq", dev, dev) / max(flat.shape[0] - 1, 1)
+        th = ch.theta.astype(np.float64).reshape((-1,) + ch.theta.shape[2:]) if sm.n_dim else np.zeros((1, geom.n_units, 0))
+        beta_mean, beta_var = th.mean(axis=0), th.var(axis=0, ddof=1) if th.shape[0] > 1 else np.zeros(th.shape[1:])
+        chi2 = ch.chi2.astype(np.float64).reshape(-1, ch.chi2.shape[2]).mean(axis=0)
+        log_z = post.log_evidence if post is not None else np.full(geom.n_units, np.nan)
+        if post is None:
+            diagnostics["log_evidence_method"] = "not available (more than 3 free parameters per unit)"
+        samples = _samples(sm, geom, "gibbs", ch.theta, ch.cmb, ch.chi2)
+        t0 = time.perf_counter()
+        r_c, e_c = Gb.diagnostics(ch.cmb)
+        samples.rhat["cmb"] = _to_vector(geom, r_c).reshape(2, geom.npix)
+        samples.ess["cmb"] = _to_vector(geom, e_c).reshape(2, geom.npix)
+        if sm.n_dim:
+            r_b, e_b = Gb.diagnostics(ch.theta)
+            for name, j, st in _param_names(sm, geom):
+                samples.rhat[name] = _per_patch(geom, r_b[:, j], st)
+                samples.ess[name] = _per_patch(geom, e_b[:, j], st)
+        timings["diagnostics_s"] = time.perf_counter() - t0
+        diagnostics.update({
+            "n_chains": int(n_chains), "burn_in": settings["burn_in"], "draws_per_chain": int(n_samples),
+            "rhat_max": {k: float(np.nanmax(v)) for k, v in samples.rhat.items()} if n_chains > 1 else None,
+            "ess_min": {k: float(np.nanmin(v)) for k, v in samples.ess.items()},
+            "ess_median": {k: float(np.nanmedian(v)) for k, v in samples.ess.items()},
+            "cmb_ess_per_s_slowest_pixel": float(np.nanmin(samples.ess["cmb"]) / ch.wall_s),
+        })
+    cmb_mean = _to_vector(geom, mean_u).reshape(2, geom.npix)
+    product = CMBProduct(mean=cmb_mean, covariance=_covariance(geom, cov_u), mask=obs.mask)
+    bm, bs, units = _beta_maps(sm, geom, beta_mean, beta_var)
+    timings["total_s"] = time.perf_counter() - t_start
+    return SeparationResult(cmb=product, beta_mean=bm, beta_std=bs, param_units=units, chi2=chi2, log_evidence=log_z,
+                            n_data_per_unit=len(sm.channel_names) * geom.n_elem, geometry=geom, model=sm,
+                            samples=samples, sampler=sampler, seed=int(seed), diagnostics=diagnostics,
+                            timings=timings, grid=grid_info, settings=settings, posterior=post, unit_data=data)
