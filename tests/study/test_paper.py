@@ -22,12 +22,34 @@ from fgbias.study.paper import StudyConfig, build_tasks, run_paper
 SMALL = dict(cases=("1", "C"), nside=4, samples=100, quick=True)  # = what `--quick --cases 1,C --nside 4` gives
 
 
+#: JSON keys that record when, where and how fast a result was made, not what it is
+VOLATILE = {"timing", "timings", "timings_s", "provenance", "created_utc", "cwd", "command_line"}
+
+
+def _strip(obj, root: str):
+    """Drop volatile keys; paths inside the study folder are made relative to it."""
+    if isinstance(obj, dict):
+        return {k: _strip(v, root) for k, v in obj.items() if k not in VOLATILE}
+    if isinstance(obj, list):
+        return [_strip(v, root) for v in obj]
+    if isinstance(obj, str):
+        return obj.replace(root, "<study>")
+    return obj
+
+
 def _digest_results(out: Path) -> dict[str, str]:
-    """sha256 of every result file in the cache (``_result.json`` holds timings, so it is left out)."""
+    """sha256 of every result file in the cache; JSON files without their timing/provenance keys.
+
+    ``_result.json`` (the cache's record of timings, host and pid) is left out. Every data file
+    (maps, covariances, chains, likelihood grids) is compared byte for byte.
+    """
     out_map = {}
     for p in sorted((out / "cache").rglob("*")):
         if p.is_file() and p.name != "_result.json":
-            out_map[str(p.relative_to(out / "cache"))] = hashlib.sha256(p.read_bytes()).hexdigest()
+            data = p.read_bytes()
+            if p.suffix == ".json":
+                data = json.dumps(_strip(json.loads(data), str(out.resolve())), sort_keys=True).encode()
+            out_map[str(p.relative_to(out / "cache"))] = hashlib.sha256(data).hexdigest()
     return out_map
 
 
