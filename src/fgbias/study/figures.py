@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import matplotlib
@@ -49,7 +50,8 @@ def _plot_curves(ax, idx, results, cases, r_in, title):
     ax.set_ylabel("posterior / max")
     ax.set_xlim(0, 0.4)
     ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=8)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8)
 
 
 def _r_figures(fig_dir, cells, results, cfg) -> list[str]:
@@ -71,8 +73,7 @@ def _r_figures(fig_dir, cells, results, cfg) -> list[str]:
             for j, r_in in enumerate(cfg.r_inputs):
                 _plot_curves(axes[0, j], idx, results, cases, r_in, f"{title}, input r = {r_in:g}")
         fig.tight_layout()
-        fig.savefig(fig_dir / fname, dpi=90)
-        plt.close(fig)
+        _save(fig, fig_dir / fname)
         made.append(fname)
     return made
 
@@ -96,14 +97,13 @@ def _beta_maps(fig_dir, cells, results, cfg) -> list[str]:
                           read_map(std[0], fields=(0,), unit="dimensionless").maps[0]))
     if not found:
         return []
-    fig = plt.figure(figsize=(4 * len(found), 5))
+    fig = plt.figure(figsize=(5 * len(found), 6.5))
     for j, (cid, m, s) in enumerate(found):
         hp.mollview(m, fig=fig.number, sub=(2, len(found), j + 1), title=f"test {cid}: mean beta_s (Q)",
                     min=-3.5, max=-2.0, cbar=True)
         hp.mollview(s, fig=fig.number, sub=(2, len(found), len(found) + j + 1), title=f"test {cid}: std beta_s (Q)",
                     min=0.0, max=0.5, cbar=True)
-    fig.savefig(fig_dir / "beta_s_maps.png", dpi=90)
-    plt.close(fig)
+    _save(fig, fig_dir / "beta_s_maps.png")
     return ["beta_s_maps.png"]
 
 
@@ -121,6 +121,29 @@ def cmb_rms_rj(nu_ghz, nside, r=0.1, tau=0.1):
     b = np.sqrt(np.sum((2 * ell + 1) / (8 * np.pi) * s.bb[: lmax + 1] * wp**2))
     f = cmb_to_rj(np.asarray(nu_ghz))
     return e * f, b * f
+
+
+def _finish_rms(fig, ax, nu, e, b, nside, ylim, title, path) -> None:
+    """Add the CMB E and B rms curves and the common axes of the frequency figures, and save."""
+    ax.loglog(nu, e, "b-", label="CMB E, tau = 0.1")
+    ax.loglog(nu, b, "b--", label="CMB B, r = 0.1")
+    ax.set_xlabel("frequency [GHz]")
+    ax.set_ylabel(f"rms over the unmasked sky [uK_RJ], Nside {nside}")
+    ax.set_ylim(*ylim)
+    ax.legend(fontsize=7)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def _save(fig, path: Path) -> None:
+    """Save a figure atomically (a killed run leaves no half-written PNG) and close it."""
+    from fgbias.atomic import atomic_write_bytes
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def _frequency_figures(fig_dir, cfg) -> list[str]:
@@ -155,30 +178,14 @@ def _frequency_figures(fig_dir, cfg) -> list[str]:
               label="synchrotron extrapolated from 30 GHz with beta_s = -2.5 (test F prior)")
     ax.loglog(nu, [np.sqrt(np.mean((d353 * (v / 353.0) ** 2.0)[:, mask] ** 2)) for v in nu], "m:",
               label="dust extrapolated from 353 GHz with beta_d = 2.0 (test H prior)")
-    ax.loglog(nu, e, "b-", label="CMB E, tau = 0.1")
-    ax.loglog(nu, b, "b--", label="CMB B, r = 0.1")
-    ax.set_xlabel("frequency [GHz]")
-    ax.set_ylabel(f"rms over the unmasked sky [uK_RJ], Nside {nside}")
-    ax.set_ylim(1e-3, 1e3)
-    ax.legend(fontsize=7)
-    ax.set_title("Foreground and CMB polarization rms (paper Fig. 3)", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(fig_dir / "frequency_rms.png", dpi=90)
-    plt.close(fig)
+    _finish_rms(fig, ax, nu, e, b, nside, (1e-3, 1e3), "Foreground and CMB polarization rms (paper Fig. 3)",
+                fig_dir / "frequency_rms.png")
 
     fig, ax = plt.subplots(figsize=(7, 5))
     ax.loglog(nu, rms(comps("D")["freefree"]), "g-", label="1% polarized free-free (test D)")
     ax.loglog(nu, rms(comps("E")["spinning_dust"]), "c-", label="1% polarized spinning dust (test E)")
-    ax.loglog(nu, e, "b-", label="CMB E, tau = 0.1")
-    ax.loglog(nu, b, "b--", label="CMB B, r = 0.1")
-    ax.set_xlabel("frequency [GHz]")
-    ax.set_ylabel(f"rms over the unmasked sky [uK_RJ], Nside {nside}")
-    ax.set_ylim(1e-4, 1e2)
-    ax.legend(fontsize=8)
-    ax.set_title("Free-free and spinning dust (paper Fig. 7)", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(fig_dir / "frequency_rms_ff_sd.png", dpi=90)
-    plt.close(fig)
+    _finish_rms(fig, ax, nu, e, b, nside, (1e-4, 1e2), "Free-free and spinning dust (paper Fig. 7)",
+                fig_dir / "frequency_rms_ff_sd.png")
     return ["frequency_rms.png", "frequency_rms_ff_sd.png"]
 
 
