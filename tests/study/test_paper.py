@@ -173,3 +173,21 @@ def test_bad_input(tmp_path, capsys):
                         "--scheduler", "tcp://127.0.0.1:1", "--no-progress"], capsys)
     assert rc == 2 and "cannot reach Dask scheduler at tcp://127.0.0.1:1" in err
     assert before.items() <= _digest_results(other).items()
+
+
+def test_realizations_average_and_standard_error(tmp_path):
+    out = tmp_path / "ens"
+    res = run_paper(out, StudyConfig(**SMALL, realizations=3), executor="serial", progress=False)
+    rows = {(r["case"], r["r_input"]): r for r in res["rows"]}
+    row = rows[("C", 0.1)]
+    assert row["realizations"] == 3
+    assert math.isfinite(row["r_bias_sigma_se"]) and row["r_bias_sigma_se"] > 0
+    # the table's bias is the mean over realizations of the per-realization (paired) biases
+    from fgbias.study.cache import ResultCache
+
+    _, cells = build_tasks(StudyConfig(**SMALL, realizations=3))
+    cache = ResultCache(out / "cache")
+    summ = {(c.case, c.r, c.realization): cache.load(c.like_r.key).summary for c in cells}
+    per = [(summ[("C", 0.1, k)]["mean"] - summ[("1", 0.1, k)]["mean"]) / summ[("C", 0.1, k)]["sigma"] for k in range(3)]
+    assert row["r_bias_sigma"] == pytest.approx(sum(per) / 3, rel=1e-12)
+    assert rows[("1", 0.1)]["r_bias_sigma"] is None
