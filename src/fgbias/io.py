@@ -30,7 +30,7 @@ from astropy.io import fits
 
 from fgbias import __version__
 from fgbias.errors import MapError
-from fgbias.units import DIMENSIONLESS, ORDERING, POLARIZATION_CONVENTION, conversion_factor, parse_unit
+from fgbias.units import DIMENSIONLESS, ORDERING, PARAMETER_UNITS, POLARIZATION_CONVENTION, conversion_factor, parse_unit
 
 
 def check_nside(nside: int, lo: int = 1, hi: int = 8192) -> int:
@@ -68,8 +68,8 @@ def write_map(
 ) -> None:
     """Write ``maps`` (shape (n_fields, npix), RING) to a HEALPix FITS file stating its unit."""
     maps = np.atleast_2d(np.asarray(maps, dtype=np.float64))
-    if unit != DIMENSIONLESS:
-        parse_unit(unit)  # refuse to write a unit we could not read back
+    if unit not in PARAMETER_UNITS:
+        parse_unit(unit)  # refuse to write a sky-brightness unit we could not read back
     header = [("POLCCONV", POLARIZATION_CONVENTION, "HEALPix/healpy (COSMO) polarization convention"),
               ("BUNIT", unit, "unit of every field"),
               ("CREATOR", f"fgbias {__version__}", "")]

@@ -53,6 +53,10 @@ ORDERING = "RING"
 MAP_UNIT = "uK_CMB"
 #: The "unit" of masks and other pure numbers.
 DIMENSIONLESS = "dimensionless"
+#: Units of maps of model parameters (an index, a physical dust temperature, a peak frequency):
+#: written as stated and never converted; not sky-brightness units, so :func:`parse_unit`
+#: still refuses a bare 'K' for a map of the sky.
+PARAMETER_UNITS = frozenset({DIMENSIONLESS, "K", "GHz"})
 #: The unit in which the parametric model of the separation is written.
 MODEL_UNIT = "uK_RJ"
 

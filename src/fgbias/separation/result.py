@@ -27,10 +27,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import h5py
-import healpy as hp
 import numpy as np
 
-from fgbias import __version__
 from fgbias.io import write_json, write_map
 from fgbias.products import CMBProduct, write_cmb_mean, write_covariance
 from fgbias.separation.model import Geometry, SeparationModel
@@ -185,25 +183,6 @@ class SeparationResult:
         }
 
 
-def _write_field_map(path: Path, maps: np.ndarray, unit: str, names: tuple[str, ...], extra: dict | None = None) -> None:
-    """A HEALPix map with the usual header; units io.write_map cannot parse (K, GHz) too.
-
-    :func:`fgbias.io.write_map` accepts only map temperature units and 'dimensionless'; a dust
-    temperature is a physical temperature in K (neither K_CMB nor K_RJ) and a peak frequency is
-    in GHz, so those maps are written here with the same header layout.
-    """
-    maps = np.atleast_2d(np.asarray(maps, dtype=np.float64))
-    if unit == DIMENSIONLESS:
-        write_map(path, maps, unit=unit, names=names, extra=extra)
-        return
-    header = [("POLCCONV", POLARIZATION_CONVENTION, "HEALPix/healpy (COSMO) polarization convention"),
-              ("BUNIT", unit, "unit of every field"), ("CREATOR", f"fgbias {__version__}", "")]
-    for key, value in (extra or {}).items():
-        header.append((key[:8].upper(), value, ""))
-    hp.write_map(str(path), list(maps), nest=False, coord="G", column_names=list(names), column_units=unit,
-                 extra_header=header, overwrite=True, dtype=np.float64)
-
-
 def write_chain(path: Path, result: SeparationResult) -> None:
     """Write ``chain.h5``: the samples, with names and units.
 
@@ -265,14 +244,14 @@ def write_separation(result: SeparationResult, out_dir: Path, extra_json: dict |
               extra={"CONTENT": "likelihood mask, 1 = keep", "MASKSRC": "data" if mask is not None else "none (all kept)"})
     for name, unit in result.param_units.items():
         for kind, store in (("mean", result.beta_mean), ("std", result.beta_std)):
-            _write_field_map(out / f"beta_{name}_{kind}.fits", store[name][None], unit, (name.upper()[:60],),
-                             extra={"CONTENT": f"posterior {kind} of {name}", "NSIDEB": geom.nside_beta})
+            write_map(out / f"beta_{name}_{kind}.fits", store[name][None], unit, (name.upper()[:60],),
+                      extra={"CONTENT": f"posterior {kind} of {name}", "NSIDEB": geom.nside_beta})
     fields = result.unit_fields
     for fname, values, content in (("chi2.fits", result.chi2, "posterior mean chi2 per unit"),
                                    ("log_evidence.fits", result.log_evidence, "ln evidence per unit")):
         names = tuple(("CHI2" if fname == "chi2.fits" else "LNZ") + (f"_{f}" if f else "") for f in fields)
-        _write_field_map(out / fname, result.unit_maps(values), DIMENSIONLESS, names,
-                         extra={"CONTENT": content, "NDATA": result.n_data_per_unit, "NSIDEB": geom.nside_beta})
+        write_map(out / fname, result.unit_maps(values), DIMENSIONLESS, names,
+                  extra={"CONTENT": content, "NDATA": result.n_data_per_unit, "NSIDEB": geom.nside_beta})
     write_chain(out / "chain.h5", result)
     summary = result.summary()
     if extra_json:
