@@ -156,12 +156,14 @@ def spinning_dust(nu_ghz, nu0_ghz, nu_peak_ghz=30.0):
 
     ``T_RJ ∝ j_nu / nu^2``, interpolated in log-log, with the table (peaked near 30 GHz)
     shifted in frequency by ``nu_peak/30`` as PySM does. Normalized to 1 at ``nu0_ghz``.
+    ``nu_peak_ghz`` broadcasts like the other arguments (a free peak frequency on a grid).
     """
     nu_tab, j_tab = _spdust_table()
-    shift = 30.0 / float(nu_peak_ghz)
+    shift = 30.0 / np.asarray(nu_peak_ghz, dtype=float)
+    lx, ly = np.log(nu_tab), np.log(j_tab)
 
     def log_t(nu):
-        nu = np.asarray(nu, dtype=float) * shift
-        return np.interp(np.log(nu), np.log(nu_tab), np.log(j_tab)) - 2.0 * np.log(nu)
+        nu = np.asarray(nu, dtype=float)
+        return np.interp(np.log(nu * shift), lx, ly) - 2.0 * np.log(nu)
 
     return np.exp(log_t(nu_ghz) - log_t(nu0_ghz))

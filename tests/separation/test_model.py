@@ -12,7 +12,7 @@ from fgbias.config import ModelConfig, get_case
 from fgbias.seeds import stream
 from fgbias.separation import grid as G
 from fgbias.separation import linalg
-from fgbias.separation.model import _spinning_dust_vectorized, build_model, make_geometry
+from fgbias.separation.model import build_model, make_geometry
 from fgbias.separation.synthetic import synthetic_sky
 from fgbias.units import cmb_to_rj
 
@@ -42,9 +42,11 @@ def test_mixing_matrix_equals_sed_functions(obs):
     A1 = sm1.mixing_matrix(theta)
     np.testing.assert_allclose(A1[:, :, 1], sed.power_law(nu[None], 30.0, theta[:, :1]), rtol=1e-13)
     np.testing.assert_allclose(A1[:, :, 2], sed.power_law(nu[None], 353.0, theta[:, 1:]), rtol=1e-13)
-    # a free spinning-dust peak: the vectorized table interpolation
-    for peak in (18.0, 30.0, 41.5):
-        np.testing.assert_allclose(_spinning_dust_vectorized(nu, 30.0, peak), sed.spinning_dust(nu, 30.0, peak), rtol=1e-12)
+    # a free spinning-dust peak: sed.spinning_dust broadcast over peaks equals it peak by peak
+    peaks = np.array([18.0, 30.0, 41.5])
+    grid = sed.spinning_dust(nu[None, :], 30.0, peaks[:, None])
+    for k, peak in enumerate(peaks):
+        np.testing.assert_allclose(grid[k], sed.spinning_dust(nu, 30.0, float(peak)), rtol=1e-12)
 
 
 @pytest.mark.parametrize("nside,nside_beta", [(4, 4), (4, 2), (8, 1)])

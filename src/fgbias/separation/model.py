@@ -108,21 +108,6 @@ class Component:
     params: tuple[ParamSpec, ...]
 
 
-def _spinning_dust_vectorized(nu_ghz, nu0_ghz, nu_peak_ghz):
-    # fgbias.sed.spinning_dust takes a scalar peak frequency; a free nu_peak needs it per grid
-    # point, so this is the same log-log interpolation of the shipped SpDust2 table with the
-    # shift broadcast (checked against sed.spinning_dust in the tests).
-    nu_tab, j_tab = sed._spdust_table()
-    shift = 30.0 / np.asarray(nu_peak_ghz, dtype=float)
-    lx, ly = np.log(nu_tab), np.log(j_tab)
-
-    def log_t(nu):
-        nu = np.asarray(nu, dtype=float)
-        return np.interp(np.log(nu * shift), lx, ly) - 2.0 * np.log(nu)
-
-    return np.exp(log_t(nu_ghz) - log_t(nu0_ghz))
-
-
 def _check_prior(spec: ParamSpec) -> None:
     """Re-check a prior (a Prior built with ``model_construct`` skips pydantic's validation)."""
     p = spec.prior
@@ -493,10 +478,7 @@ class SeparationModel:
         elif comp.sed == "mbb":
             col = sed.modified_blackbody(nu, comp.nu0_ghz, vals["beta"], vals["temperature_k"])
         elif comp.sed == "spdust2":
-            if depends:
-                col = _spinning_dust_vectorized(nu, comp.nu0_ghz, vals["nu_peak_ghz"])
-            else:
-                col = sed.spinning_dust(nu, comp.nu0_ghz, vals["nu_peak_ghz"])
+            col = sed.spinning_dust(nu, comp.nu0_ghz, vals["nu_peak_ghz"])
         else:  # pragma: no cover
             raise ConfigError(f"unknown SED {comp.sed!r} of {comp.name}")
         col = np.asarray(col, dtype=float)
