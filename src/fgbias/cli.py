@@ -9,7 +9,6 @@ leaves nothing behind.
 from __future__ import annotations
 
 import json
-import os
 import sys
 from pathlib import Path
 from typing import Annotated, Optional

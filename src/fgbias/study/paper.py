@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,8 +32,6 @@ import numpy as np
 from fgbias.config import CASE_ORDER, CaseConfig, get_case, with_overrides
 from fgbias.errors import ConfigError
 from fgbias.study.tasks import Task, canonical_json
-
-logger = logging.getLogger("fgbias.study")
 
 R_INPUTS = (0.0, 0.1)
 TAU_INPUT = 0.1
