@@ -108,6 +108,13 @@ class CMBProduct:
         return nside_of_length(self.mean.shape[-1])
 
 
+def covariance_filename(handoff: str = "marginal") -> str:
+    """File name of the CMB covariance of a hand-off (:mod:`fgbias.separation.handoff`) in a
+    separation folder: ``cmb_cov.h5`` for the posterior covariance (``marginal``), else
+    ``cmb_cov_<name>.h5``."""
+    return "cmb_cov.h5" if handoff == "marginal" else f"cmb_cov_{handoff}.h5"
+
+
 def write_covariance(path: str | Path, cov: CMBCovariance, attrs: dict | None = None) -> None:
     with h5py.File(path, "w") as h5:
         h5.attrs.update({

@@ -1,7 +1,8 @@
 """``fgbias likelihood SEPDIR --param r|tau|r,tau --out DIR``: the pixel likelihood of a separation.
 
-Reads ``SEPDIR/cmb_mean.fits`` (Q/U, uK_CMB), ``SEPDIR/cmb_cov.h5`` (uK_CMB^2, with its block
-structure) and ``SEPDIR/mask.fits`` (1 = keep; or ``--mask FILE``), and writes, atomically
+Reads ``SEPDIR/cmb_mean.fits`` (Q/U, uK_CMB), the covariance of the chosen hand-off
+(``--noise``: ``SEPDIR/cmb_cov_response.h5`` by default, ``SEPDIR/cmb_cov.h5`` for ``marginal``;
+uK_CMB^2, with its block structure; see :mod:`fgbias.separation.handoff`) and ``SEPDIR/mask.fits`` (1 = keep; or ``--mask FILE``), and writes, atomically
 (the folder appears complete or not at all):
 
 ``DIR/<param>_grid.csv``
@@ -31,15 +32,19 @@ __all__ = ["likelihood_cmd", "run_likelihood", "PARAMS"]
 PARAMS = ("r", "tau", "r,tau")
 
 
-def _read_inputs(sepdir: Path, mask_path: Path | None):
+def _read_inputs(sepdir: Path, mask_path: Path | None, noise: str = "marginal"):
     from fgbias.io import read_map
-    from fgbias.products import read_cmb_mean, read_covariance
+    from fgbias.products import covariance_filename, read_cmb_mean, read_covariance
 
     sepdir = Path(sepdir)
     if not sepdir.is_dir():
         raise MapError(f"separation folder not found: {sepdir}")
+    cov_path = sepdir / covariance_filename(noise)
+    if not cov_path.is_file():
+        raise MapError(f"{sepdir} has no covariance for the hand-off --noise {noise} ({cov_path.name}); "
+                       f"separate again with this version of fgbias, or choose --noise marginal")
     cmb = read_cmb_mean(sepdir / "cmb_mean.fits")
-    cov = read_covariance(sepdir / "cmb_cov.h5")
+    cov = read_covariance(cov_path)
     mpath = Path(mask_path) if mask_path is not None else sepdir / "mask.fits"
     mask = read_map(mpath, fields=(0,), unit="dimensionless", what=f"mask {mpath}").maps[0]
     if np.any((mask < 0) | (mask > 1)):
@@ -67,8 +72,14 @@ def run_likelihood(
     regularization: float = 0.0,
     mask: Path | None = None,
     overwrite: bool = False,
+    noise: str | None = None,
 ) -> dict:
-    """The work behind ``fgbias likelihood``; returns the summary written to ``*_summary.json``."""
+    """The work behind ``fgbias likelihood``; returns the summary written to ``*_summary.json``.
+
+    ``noise`` names the hand-off (:mod:`fgbias.separation.handoff`): which of the separation's
+    covariances of the CMB map is used as ``N`` (default :data:`DEFAULT_HANDOFF`).
+    """
+    from fgbias.separation.handoff import DEFAULT_HANDOFF, get_handoff
     from fgbias.atomic import atomic_directory
     from fgbias.io import provenance, write_json
     from fgbias.likelihood.pixlike import PixelLikelihood, default_r_grid
@@ -84,12 +95,14 @@ def run_likelihood(
     if int(points) < 3:
         raise ConfigError(f"--points must be at least 3, got {points}")
     r_grid = None if r_max is None else default_r_grid(r_max, points)
+    noise = DEFAULT_HANDOFF if noise is None else noise
+    get_handoff(noise)
 
-    cmb, cov, mk, mpath = _read_inputs(Path(sepdir), mask)
+    cmb, cov, mk, mpath = _read_inputs(Path(sepdir), mask, noise)
     lik = PixelLikelihood(cmb, cov, mk, regularization=regularization)
     tag = param.replace(",", "_")
     inputs = {"sepdir": str(Path(sepdir).resolve()), "mask": str(Path(mpath).resolve()),
-              "covariance_kind": cov.kind, "n_pixels": int(lik.pixels.size), "n": int(lik.n),
+              "noise": noise, "covariance_kind": cov.kind, "n_pixels": int(lik.pixels.size), "n": int(lik.n),
               "nside": int(lik.nside), "regularization_uK2": float(regularization)}
 
     if param == "r":
@@ -113,6 +126,7 @@ def run_likelihood(
         rr, tt = np.meshgrid(surf.r, surf.tau)
         cols, header = [rr.ravel(), tt.ravel(), surf.lnl.ravel(), post.ravel()], ["r", "tau", "lnL", "posterior"]
         comment = "2-D (r, tau) likelihood; lnL natural log; posterior density per unit r per unit tau (flat prior, r >= 0)"
+    summary["noise"] = noise
     summary["inputs"] = inputs
     summary["units"] = {"r": "dimensionless", "tau": "dimensionless", "maps": "uK_CMB", "covariance": "uK_CMB^2"}
     summary["provenance"] = provenance(stage="likelihood")
@@ -138,10 +152,14 @@ def likelihood_cmd(
     regularization: Annotated[float, typer.Option("--regularization", help="white noise (uK_CMB^2) added to the covariance diagonal, only if S + N is singular")] = 0.0,
     mask: Annotated[Optional[Path], typer.Option("--mask", help="mask FITS (1 = keep) instead of SEPDIR/mask.fits")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="replace an existing output folder")] = False,
+    noise: Annotated[Optional[str], typer.Option("--noise", help="hand-off: which covariance of the CMB map is N: response "
+                                                                 "(the default: frequentist error of the posterior-mean map) "
+                                                                 "or marginal (the posterior covariance, the paper's recipe)",
+                                                 show_default=False)] = None,
 ) -> None:
     """Exact pixel likelihood of r and/or tau from a separation's CMB map and covariance."""
     s = run_likelihood(sepdir, param, out, tau=tau, r=r, r_max=r_max, points=points,
-                       regularization=regularization, mask=mask, overwrite=overwrite)
+                       regularization=regularization, mask=mask, overwrite=overwrite, noise=noise)
     typer.echo(f"wrote {out}: " + _one_line(s))
 
 

@@ -8,8 +8,8 @@ the physical range (``r >= 0``; for ``tau`` the grid's range):
     posterior mean and standard deviation;
 ``upper95``
     the 95% posterior quantile (the paper's limit for ``r = 0`` skies);
-``interval68``
-    central 68% posterior interval (16% and 84% quantiles);
+``interval68``, ``interval95``
+    central 68% and 95% posterior intervals (16-84% and 2.5-97.5% quantiles);
 ``ml``
     the maximum-likelihood value, *not* restricted by the prior (for ``r`` it may be slightly
     negative, which keeps the ML estimator unbiased at ``r = 0``);
@@ -226,6 +226,7 @@ class LikelihoodCurve:
             "ml": ml,
             "lnl_max": lmax,
             "interval68": [quant(0.16), quant(0.84)],
+            "interval95": [quant(0.025), quant(0.975)],
             "lr_interval68": lr68,
             "lr_interval95": lr95,
             "lr_intervals_closed": bool(c68 and c95),

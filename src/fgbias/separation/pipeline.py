@@ -23,6 +23,7 @@ from fgbias.products import CMBCovariance, CMBProduct
 from fgbias.seeds import stream
 from fgbias.separation import exact as E
 from fgbias.separation import gibbs as Gb
+from fgbias.separation.handoff import HANDOFFS
 from fgbias.separation.model import MAX_EXACT_DIM, Geometry, SeparationModel, build_model, make_geometry, unit_data
 from fgbias.separation.result import Samples, SeparationResult
 
@@ -213,9 +214,22 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
         })
     cmb_mean = _to_vector(geom, mean_u).reshape(2, geom.npix)
     product = CMBProduct(mean=cmb_mean, covariance=_covariance(geom, cov_u), mask=obs.mask)
+    # the other hand-offs' covariances of the same map (the marginal one is the product's own);
+    # with Gibbs they come from the exact grid, as the evidence does
+    handoff_cov = {}
+    t0 = time.perf_counter()
+    for name, h in HANDOFFS.items():
+        if name == "marginal":
+            continue
+        if post is None and h.needs_exact:
+            diagnostics.setdefault("handoffs_skipped", []).append(name)
+            continue
+        handoff_cov[name] = _covariance(geom, h.compute(sm, data, post))
+    timings["handoffs_s"] = time.perf_counter() - t0
     bm, bs, units = _beta_maps(sm, geom, beta_mean, beta_var)
     timings["total_s"] = time.perf_counter() - t_start
     return SeparationResult(cmb=product, beta_mean=bm, beta_std=bs, param_units=units, chi2=chi2, log_evidence=log_z,
                             n_data_per_unit=len(sm.channel_names) * geom.n_elem, geometry=geom, model=sm,
                             samples=samples, sampler=sampler, seed=int(seed), diagnostics=diagnostics,
-                            timings=timings, grid=grid_info, settings=settings, posterior=post, unit_data=data)
+                            timings=timings, grid=grid_info, settings=settings, posterior=post, unit_data=data,
+                            handoff_covariances=handoff_cov)

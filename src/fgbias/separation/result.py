@@ -3,8 +3,10 @@
 Files written by :func:`write_separation` into a folder (the caller makes it atomic)::
 
     cmb_mean.fits              CMB posterior mean, Q and U, uK_CMB
-    cmb_cov.h5                 its covariance with the block structure explicit (fgbias.products),
-                               always with ``variance`` (2, Np)
+    cmb_cov.h5                 its posterior covariance (hand-off ``marginal``) with the block
+                               structure explicit (fgbias.products), always with ``variance`` (2, Np)
+    cmb_cov_<name>.h5          the covariance of the same map for each other hand-off
+                               (fgbias.separation.handoff; ``response`` is the default one)
     mask.fits                  the likelihood's mask (1 = keep), copied from the data
     beta_<name>_mean.fits      posterior mean of each spectral parameter, one map per parameter
     beta_<name>_std.fits       and its posterior standard deviation; <name> is e.g.
@@ -30,7 +32,7 @@ import h5py
 import numpy as np
 
 from fgbias.io import write_json, write_map
-from fgbias.products import CMBProduct, write_cmb_mean, write_covariance
+from fgbias.products import CMBCovariance, CMBProduct, covariance_filename, write_cmb_mean, write_covariance
 from fgbias.separation.model import Geometry, SeparationModel
 from fgbias.units import DIMENSIONLESS, ORDERING, POLARIZATION_CONVENTION
 
@@ -104,6 +106,9 @@ class SeparationResult:
         The exact computation's per-unit grids and moments (None if not computed), and
     unit_data : fgbias.separation.exact.UnitData or None
         the data in the kernel's layout: what :meth:`cmb_cdf` needs.
+    handoff_covariances : dict name -> CMBCovariance
+        The covariance of the same CMB map for every hand-off other than ``marginal``
+        (:mod:`fgbias.separation.handoff`), written as ``cmb_cov_<name>.h5``.
     """
 
     cmb: CMBProduct
@@ -124,6 +129,18 @@ class SeparationResult:
     settings: dict = field(default_factory=dict)
     posterior: object = None
     unit_data: object = None
+    handoff_covariances: dict = field(default_factory=dict)
+
+    def covariance(self, handoff: str = "marginal") -> CMBCovariance:
+        """The CMB map's covariance under hand-off ``handoff`` (uK_CMB^2)."""
+        if handoff == "marginal":
+            return self.cmb.covariance
+        if handoff not in self.handoff_covariances:
+            from fgbias.separation.handoff import get_handoff
+
+            get_handoff(handoff)  # an unknown name says so
+            raise ValueError(f"hand-off {handoff!r} was not computed for this separation")
+        return self.handoff_covariances[handoff]
 
     def cmb_cdf(self, values: np.ndarray) -> np.ndarray:
         """Posterior CDF of the CMB at ``values`` (2, npix) uK_CMB, per pixel and Stokes parameter.
@@ -175,12 +192,20 @@ class SeparationResult:
                                            "prior normalized over its bounds, Gaussian noise normalization included",
                              "total": float(np.sum(lz)) if np.all(np.isfinite(lz)) else None,
                              "method": self.diagnostics.get("log_evidence_method", "quadrature")},
+            "handoffs": {name: {"file": covariance_filename(name), "summary": _handoff_summary(name)}
+                         for name in ("marginal", *self.handoff_covariances)},
             "timings_s": self.timings,
             "grid": self.grid,
             "diagnostics": self.diagnostics,
             "units": {"cmb": "uK_CMB", "cmb_covariance": "uK_CMB^2", "chi2": "dimensionless",
                       "log_evidence": "dimensionless (natural log)", **self.param_units},
         }
+
+
+def _handoff_summary(name: str) -> str:
+    from fgbias.separation.handoff import HANDOFFS
+
+    return HANDOFFS[name].summary
 
 
 def write_chain(path: Path, result: SeparationResult) -> None:
@@ -236,8 +261,10 @@ def write_separation(result: SeparationResult, out_dir: Path, extra_json: dict |
     out.mkdir(parents=True, exist_ok=True)
     geom = result.geometry
     write_cmb_mean(out / "cmb_mean.fits", result.cmb.mean)
-    write_covariance(out / "cmb_cov.h5", result.cmb.covariance,
-                     attrs={"sampler": result.sampler, "nside_beta": geom.nside_beta, "qu_common": geom.qu_common})
+    for name in ("marginal", *result.handoff_covariances):
+        write_covariance(out / covariance_filename(name), result.covariance(name),
+                         attrs={"sampler": result.sampler, "nside_beta": geom.nside_beta, "qu_common": geom.qu_common,
+                                "handoff": name, "handoff_summary": _handoff_summary(name)})
     mask = result.cmb.mask
     mask_map = np.ones(geom.npix) if mask is None else np.asarray(mask, dtype=float)
     write_map(out / "mask.fits", mask_map[None], unit=DIMENSIONLESS, names=("MASK",),

@@ -23,6 +23,10 @@ def paper_cmd(
     workers: Annotated[Optional[int], typer.Option("--workers", help="worker processes")] = None,
     scheduler: Annotated[Optional[str], typer.Option("--scheduler", help="Dask scheduler address tcp://HOST:PORT")] = None,
     no_progress: Annotated[bool, typer.Option("--no-progress", help="no progress bar")] = False,
+    noise: Annotated[Optional[str], typer.Option("--noise", help="hand-offs, comma-separated: the first gives the table "
+                                                                 "(default response); others (e.g. marginal) are computed "
+                                                                 "side by side", show_default=False)] = None,
+    no_tau: Annotated[bool, typer.Option("--no-tau", help="skip the tau likelihood (r-only ensembles)")] = False,
 ) -> None:
     """Run every case of the paper's Table 1 for r = 0 and 0.1: table, figures, report."""
     from fgbias.config import CASE_ORDER
@@ -35,7 +39,9 @@ def paper_cmd(
     if scheduler is not None and executor == "local":
         executor = "dask"
     ids = tuple(CASE_ORDER) if cases is None else tuple(c.strip() for c in cases.split(",") if c.strip())
-    kw = dict(cases=ids, realizations=realizations, seed=seed, sampler=sampler)
+    kw = dict(cases=ids, realizations=realizations, seed=seed, sampler=sampler, tau_likelihood=not no_tau)
+    if noise is not None:
+        kw["noise"] = tuple(n.strip() for n in noise.split(",") if n.strip())
     if nside is not None:
         kw["nside"] = nside
     cfg = quick_config(**kw) if quick else StudyConfig(**kw)

@@ -16,7 +16,12 @@ Definitions (the paper's, section 4 and Table 2):
   about 1.2 sigma from zero, and upper limits otherwise);
 * with ``--realizations N`` every number is averaged over the N realizations and the bias gets
   its standard error, which separates the bias of the mismatch from realization scatter (the
-  paper used one realization).
+  paper used one realization); ``ensemble.json`` / ``ensemble.md`` give, per case, input r and
+  hand-off, the ensemble mean of r with its standard error, the scatter, the coverage, the map's
+  chi2/n and its residuals by foreground S/N (:mod:`fgbias.study.ensemble`);
+* ``--noise A,B``: the hand-offs (:mod:`fgbias.separation.handoff`) computed side by side on the
+  same maps; the first one (default ``response``) gives the table's main columns, the tau
+  likelihood and the figures, the others an r column and a bias column each.
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ import numpy as np
 
 from fgbias.config import CASE_ORDER, CaseConfig, get_case, with_overrides
 from fgbias.errors import ConfigError
+from fgbias.separation.handoff import DEFAULT_HANDOFF
 from fgbias.study.tasks import Task, canonical_json
 
 R_INPUTS = (0.0, 0.1)
@@ -52,11 +58,25 @@ class StudyConfig:
     samples: int = 200
     separation_options: dict = field(default_factory=dict)
     quick: bool = False
+    #: hand-offs (fgbias.separation.handoff): the first gives the table, the figures and tau;
+    #: the others get the r likelihood and the diagnostics too, side by side on the same maps
+    noise: tuple[str, ...] = (DEFAULT_HANDOFF,)
+    #: run the tau likelihood (``--no-tau`` leaves it out: r-only ensembles, tau columns empty)
+    tau_likelihood: bool = True
+
+    def __post_init__(self) -> None:
+        from fgbias.separation.handoff import get_handoff
+
+        if not self.noise or len(set(self.noise)) != len(self.noise):
+            raise ConfigError(f"--noise needs one or more distinct hand-offs, got {','.join(self.noise) or 'none'}")
+        for name in self.noise:
+            get_handoff(name)
 
     def as_dict(self) -> dict:
         return {"format": STUDY_FORMAT, "cases": list(self.cases), "r_inputs": list(self.r_inputs), "tau": self.tau,
                 "seed": self.seed, "realizations": self.realizations, "nside": self.nside, "sampler": self.sampler,
-                "samples": self.samples, "separation_options": self.separation_options, "quick": self.quick}
+                "samples": self.samples, "separation_options": self.separation_options, "quick": self.quick,
+                "noise": list(self.noise), "tau_likelihood": self.tau_likelihood}
 
     @property
     def fingerprint(self) -> str:
@@ -82,7 +102,11 @@ def resolve_cases(ids) -> list[CaseConfig]:
 
 @dataclass(frozen=True)
 class CellTasks:
-    """The tasks of one (case, r, realization) cell."""
+    """The tasks of one (case, r, realization) cell.
+
+    ``like_r`` and ``like_tau`` use the study's first hand-off; ``like_r_by`` and ``diagnose_by``
+    hold the r likelihood and the calibration diagnostics of every hand-off, by name.
+    """
 
     case: str
     r: float
@@ -90,7 +114,9 @@ class CellTasks:
     simulate: Task
     separate: Task
     like_r: Task
-    like_tau: Task
+    like_tau: Task | None
+    like_r_by: dict = field(default_factory=dict)
+    diagnose_by: dict = field(default_factory=dict)
 
 
 def build_tasks(cfg: StudyConfig) -> tuple[list[Task], list[CellTasks]]:
@@ -118,13 +144,24 @@ def build_tasks(cfg: StudyConfig) -> tuple[list[Task], list[CellTasks]]:
                             "samples": cfg.samples, "seed": cfg.seed + 1000 * k, "options": cfg.separation_options},
                     deps=(sim.key,), code_deps=stages.SEP_CODE,
                 )
-                lr = Task(name=f"likelihood_r/case={case.id}/r={r:g}/real={k}", func="fgbias.study.stages:likelihood_task",
-                          params={"param": "r", "tau": cfg.tau}, deps=(sep.key,), code_deps=stages.LIKE_CODE)
-                lt = Task(name=f"likelihood_tau/case={case.id}/r={r:g}/real={k}", func="fgbias.study.stages:likelihood_task",
-                          params={"param": "tau", "r": r}, deps=(sep.key,), code_deps=stages.LIKE_CODE)
-                for t in (sim, sep, lr, lt):
-                    tasks.setdefault(t.key, t)
-                cells.append(CellTasks(case.id, r, k, sim, sep, lr, lt))
+                like_r, diag = {}, {}
+                for noise in cfg.noise:
+                    like_r[noise] = Task(
+                        name=f"likelihood_r/case={case.id}/r={r:g}/real={k}/noise={noise}",
+                        func="fgbias.study.stages:likelihood_task", params={"param": "r", "tau": cfg.tau, "noise": noise},
+                        deps=(sep.key,), code_deps=stages.LIKE_CODE)
+                    diag[noise] = Task(
+                        name=f"diagnose/case={case.id}/r={r:g}/real={k}/noise={noise}",
+                        func="fgbias.study.stages:diagnose_task", params={"noise": noise, "r": r, "tau": cfg.tau},
+                        deps=(sim.key, sep.key), code_deps=stages.DIAG_CODE)
+                lt = (Task(name=f"likelihood_tau/case={case.id}/r={r:g}/real={k}",
+                           func="fgbias.study.stages:likelihood_task",
+                           params={"param": "tau", "r": r, "noise": cfg.noise[0]}, deps=(sep.key,),
+                           code_deps=stages.LIKE_CODE) if cfg.tau_likelihood else None)
+                for t in (sim, sep, *like_r.values(), lt, *diag.values()):
+                    if t is not None:
+                        tasks.setdefault(t.key, t)
+                cells.append(CellTasks(case.id, r, k, sim, sep, like_r[cfg.noise[0]], lt, like_r, diag))
     return list(tasks.values()), cells
 
 
@@ -144,44 +181,52 @@ def _fmt_paper(case: CaseConfig, r: float) -> dict:
     return out
 
 
+def _se(v) -> float | None:
+    return float(np.std(v, ddof=1) / np.sqrt(len(v))) if len(v) > 1 else None
+
+
+def _r_columns(per: list[dict], base: list[dict] | None) -> dict:
+    """The r columns of a row from per-realization r summaries (and the baseline's, paired)."""
+    rb = [(s["mean"] - b["mean"]) / s["sigma"] for s, b in zip(per, base)] if base is not None else []
+    avg = lambda key: float(np.mean([s[key] for s in per]))  # noqa: E731
+    return {"r_mean": avg("mean"), "r_sigma": avg("sigma"), "r_upper95": avg("upper95"), "r_ml": avg("ml"),
+            "r_detection_sigma": avg("detection_sigma"),
+            # detached: zero outside the 1-sigma likelihood-ratio interval, L(0) < exp(-1/2) L_max
+            "r_detached": bool(np.mean([s["detection_sigma"] > 1.0 for s in per]) >= 0.5),
+            "r_bias_sigma": float(np.mean(rb)) if rb else None, "r_bias_sigma_se": _se(rb)}
+
+
 def aggregate(cfg: StudyConfig, cells: list[CellTasks], results: dict) -> list[dict]:
-    """One table row per (case, r): the paper's Table 2 with our numbers and the paper's."""
+    """One table row per (case, r): the paper's Table 2 with our numbers and the paper's.
+
+    The row's r and tau columns are those of the study's first hand-off; ``by_noise`` holds the
+    r columns (and the map's chi2/n under ``S(r_in) + N``) of every hand-off.
+    """
     cases = {c.id: c for c in resolve_cases(cfg.cases)}
-    summ = {}
-    for cell in cells:
-        res_r, res_t = results[cell.like_r.key], results[cell.like_tau.key]
-        # detached: zero outside the 1-sigma likelihood-ratio interval, L(0) < exp(-1/2) L_max
-        summ[(cell.case, cell.r, cell.realization)] = {"r": res_r.summary, "tau": res_t.summary,
-                                                       "detached": res_r.summary["detection_sigma"] > 1.0}
+    by = {(cell.case, cell.r, cell.realization): cell for cell in cells}
     rows = []
     for r in cfg.r_inputs:
         for cid in cfg.cases:
             case = cases[cid]
-            per = [summ[(cid, r, k)] for k in range(cfg.realizations)]
+            mine = [by[(cid, r, k)] for k in range(cfg.realizations)]
             base = case.baseline
-            rb, tb = [], []
-            if base is not None:
-                for k, s in enumerate(per):
-                    b = summ[(base, r, k)]
-                    rb.append((s["r"]["mean"] - b["r"]["mean"]) / s["r"]["sigma"])
-                    tb.append((s["tau"]["mean"] - b["tau"]["mean"]) / s["tau"]["sigma"])
-
-            def avg(key, sub):
-                return float(np.mean([s[sub][key] for s in per]))
-
-            def se(v):
-                return float(np.std(v, ddof=1) / np.sqrt(len(v))) if len(v) > 1 else None
-
-            row = {
-                "case": cid, "name": case.name, "category": case.category, "baseline": base, "r_input": r,
-                "r_mean": avg("mean", "r"), "r_sigma": avg("sigma", "r"), "r_upper95": avg("upper95", "r"),
-                "r_ml": avg("ml", "r"), "r_detection_sigma": avg("detection_sigma", "r"),
-                "r_detached": bool(np.mean([s["detached"] for s in per]) >= 0.5),
-                "r_bias_sigma": float(np.mean(rb)) if rb else None, "r_bias_sigma_se": se(rb),
-                "tau_mean": avg("mean", "tau"), "tau_sigma": avg("sigma", "tau"),
-                "tau_bias_sigma": float(np.mean(tb)) if tb else None, "tau_bias_sigma_se": se(tb),
-                "realizations": cfg.realizations,
-            }
+            theirs = [by[(base, r, k)] for k in range(cfg.realizations)] if base is not None else None
+            by_noise = {}
+            for noise in cfg.noise:
+                per = [results[c.like_r_by[noise].key].summary for c in mine]
+                ref = [results[c.like_r_by[noise].key].summary for c in theirs] if theirs is not None else None
+                by_noise[noise] = _r_columns(per, ref)
+                by_noise[noise]["chi2_per_n"] = float(np.mean([results[c.diagnose_by[noise].key].summary["chi2_per_n"]
+                                                               for c in mine]))
+            tau = [results[c.like_tau.key].summary for c in mine] if cfg.tau_likelihood else []
+            tb = ([(s["mean"] - results[b.like_tau.key].summary["mean"]) / s["sigma"] for s, b in zip(tau, theirs)]
+                  if theirs is not None and tau else [])
+            row = {"case": cid, "name": case.name, "category": case.category, "baseline": base, "r_input": r,
+                   "noise": cfg.noise[0], **by_noise[cfg.noise[0]],
+                   "tau_mean": float(np.mean([s["mean"] for s in tau])) if tau else None,
+                   "tau_sigma": float(np.mean([s["sigma"] for s in tau])) if tau else None,
+                   "tau_bias_sigma": float(np.mean(tb)) if tb else None, "tau_bias_sigma_se": _se(tb),
+                   "realizations": cfg.realizations, "by_noise": by_noise}
             row.update(_fmt_paper(case, r))
             rows.append(row)
     return rows
@@ -197,13 +242,22 @@ def _fmt_bias(v, se):
     return f"{v:+.1f}" + (f" ± {se:.1f}" if se is not None else "")
 
 
+def _alt_cells(row: dict | None, noise: str) -> str:
+    if row is None:
+        return "| | "
+    c = row["by_noise"][noise]
+    return f"| {c['r_mean']:.3f} ± {c['r_sigma']:.3f} | {_fmt_bias(c['r_bias_sigma'], c['r_bias_sigma_se'])} "
+
+
 def table_markdown(rows: list[dict]) -> str:
     """The table laid out as the paper's Table 2, ours beside the paper's."""
     by = {(r["case"], r["r_input"]): r for r in rows}
     ids = list(dict.fromkeys(r["case"] for r in rows))
-    out = ["| Test | r (r=0): ours | paper | r (r=0.1): ours | paper | bias (σ): ours | paper "
-           "| τ (τ=0.1): ours | paper | bias (σ): ours | paper |",
-           "|---|---|---|---|---|---|---|---|---|---|---|"]
+    alts = [k for k in rows[0].get("by_noise", {}) if k != rows[0].get("noise")] if rows else []
+    alt_head = "".join(f" | r (r=0.1): {a} | bias (σ): {a}" for a in alts)
+    out = ["| Test | r (r=0): ours | paper | r (r=0.1): ours | paper | bias (σ): ours | paper" + alt_head +
+           " | τ (τ=0.1): ours | paper | bias (σ): ours | paper |",
+           "|---|---|---|---|---|---|---" + "|---|---" * len(alts) + "|---|---|---|---|"]
     for cid in ids:
         r0, r1 = by.get((cid, 0.0)), by.get((cid, 0.1))
         ref = r1 or r0
@@ -221,18 +275,20 @@ def table_markdown(rows: list[dict]) -> str:
 
         r1_txt = f"{r1['r_mean']:.3f} ± {r1['r_sigma']:.3f}" if r1 else ""
         r1_pap = f"{r1['paper_r_mean']:.3f} ± {r1['paper_r_sigma']:.3f}" if r1 and r1["paper_r_mean"] is not None else "—"
-        tau_txt = f"{ref['tau_mean']:.3f} ± {ref['tau_sigma']:.3f}"
+        tau_txt = f"{ref['tau_mean']:.3f} ± {ref['tau_sigma']:.3f}" if ref["tau_mean"] is not None else "—"
         tau_pap = f"{ref['paper_tau_mean']:.3f} ± {ref['paper_tau_sigma']:.3f}" if ref["paper_tau_mean"] is not None else "—"
         out.append(
             f"| ({cid}) {ref['name']} | {r0_txt(r0)} | {r0_txt(r0, True)} | {r1_txt} | {r1_pap} "
             f"| {_fmt_bias(r1['r_bias_sigma'], r1['r_bias_sigma_se']) if r1 else ''} | {(r1 or {}).get('paper_r_bias_sigma') or '—'} "
+            + "".join(_alt_cells(r1, a) for a in alts) +
             f"| {tau_txt} | {tau_pap} | {_fmt_bias(ref['tau_bias_sigma'], ref['tau_bias_sigma_se'])} "
             f"| {ref.get('paper_tau_bias_sigma') or '—'} |"
         )
     return "\n".join(out) + "\n"
 
 
-CSV_KEYS = ["case", "name", "r_input", "r_mean", "r_sigma", "r_upper95", "r_detached", "r_bias_sigma", "r_bias_sigma_se",
+CSV_KEYS = ["case", "name", "r_input", "noise", "r_mean", "r_sigma", "r_upper95", "r_detached", "r_bias_sigma", "r_bias_sigma_se",
+            "chi2_per_n",
             "tau_mean", "tau_sigma", "tau_bias_sigma", "tau_bias_sigma_se", "paper_r_mean", "paper_r_sigma",
             "paper_r_upper95", "paper_r_bias_sigma", "paper_tau_mean", "paper_tau_sigma", "paper_tau_bias_sigma",
             "realizations"]
@@ -284,6 +340,8 @@ def link_case_folders(out: Path, cells: list[CellTasks], results: dict) -> None:
         d.mkdir(parents=True, exist_ok=True)
         for name, task in (("simulation", cell.simulate), ("separation", cell.separate),
                            ("likelihood_r", cell.like_r), ("likelihood_tau", cell.like_tau)):
+            if task is None:
+                continue
             link = d / name
             target = os.path.relpath(results[task.key].path, d)
             if link.is_symlink() or link.exists():
@@ -299,6 +357,7 @@ def run_paper(out: Path, cfg: StudyConfig, executor: str = "local", workers: int
     from fgbias.atomic import atomic_write_json, atomic_write_text
     from fgbias.io import provenance
     from fgbias.study.cache import ResultCache
+    from fgbias.study.ensemble import ensemble_markdown, ensemble_statistics
     from fgbias.study.executors import run_tasks, stage_timings
     from fgbias.study.figures import make_figures
     from fgbias.study.report import write_report
@@ -318,6 +377,9 @@ def run_paper(out: Path, cfg: StudyConfig, executor: str = "local", workers: int
     atomic_write_json(out / "table.json", rows)
     atomic_write_text(out / "table.md", table_markdown(rows))
     atomic_write_text(out / "table.csv", table_csv(rows))
+    ens = ensemble_statistics(cfg, cells, results)
+    atomic_write_json(out / "ensemble.json", ens)
+    atomic_write_text(out / "ensemble.md", ensemble_markdown(ens))
     link_case_folders(out, cells, results)
     t1 = time.perf_counter()
     figures = make_figures(out, cfg, cells, results)
@@ -328,4 +390,4 @@ def run_paper(out: Path, cfg: StudyConfig, executor: str = "local", workers: int
     prov = provenance(study=cfg.as_dict(), fingerprint=cfg.fingerprint)
     atomic_write_json(out / "provenance.json", {**prov, "timings": timings})
     write_report(out, rows, figures, prov, timings)
-    return {"rows": rows, "timings": timings, "figures": figures}
+    return {"rows": rows, "timings": timings, "figures": figures, "ensemble": ens}

@@ -1,4 +1,4 @@
-"""The task functions of the study: simulate, separate, likelihood (r or tau).
+"""The task functions of the study: simulate, separate, likelihood (r or tau), diagnose.
 
 Each is a pure function of its parameters and its input folders (the contract of
 :mod:`fgbias.study.tasks`), so its result can be cached under the hash of its inputs and
@@ -19,7 +19,8 @@ import numpy as np
 SIM_CODE = ("fgbias.sky", "fgbias.sed", "fgbias.units", "fgbias.instrument", "fgbias.spectra", "fgbias.seeds",
             "fgbias.config", "fgbias.io", "fgbias.observation")
 SEP_CODE = ("fgbias.separation", "fgbias.sed", "fgbias.units", "fgbias.config", "fgbias.products", "fgbias.observation")
-LIKE_CODE = ("fgbias.likelihood", "fgbias.spectra", "fgbias.products")
+LIKE_CODE = ("fgbias.likelihood", "fgbias.spectra", "fgbias.products", "fgbias.separation.handoff")
+DIAG_CODE = LIKE_CODE + ("fgbias.study.diagnostics",)
 
 
 def _only(inputs: dict[str, Path]) -> Path:
@@ -72,7 +73,19 @@ def likelihood_task(params: dict, inputs: dict[str, Path], workdir: Path) -> dic
 
     sepdir = _only(inputs) / "separation"
     summary = run_likelihood(sepdir, params["param"], Path(workdir) / "likelihood", tau=params.get("tau", 0.1),
-                             r=params.get("r", 0.0))
+                             r=params.get("r", 0.0), noise=params.get("noise"))
     summary.pop("provenance", None)
     summary.pop("inputs", None)
     return summary
+
+
+def diagnose_task(params: dict, inputs: dict[str, Path], workdir: Path) -> dict:
+    """How well a hand-off's covariance describes the map's actual error (needs the truth).
+
+    Params ``noise`` (the hand-off), ``r`` (the input r) and ``tau``; inputs the simulation
+    and the separation folders, in that order.  See :func:`fgbias.study.diagnostics.diagnose`.
+    """
+    from fgbias.study.diagnostics import diagnose
+
+    sim, sep = (Path(p) for p in inputs.values())
+    return diagnose(sim / "sim", sep / "separation", params["noise"], r=params["r"], tau=params.get("tau", 0.1))

@@ -1,0 +1,102 @@
+"""Hand-offs: which covariance of the separated CMB map is handed to the likelihood.
+
+The likelihood (:mod:`fgbias.likelihood.pixlike`) models the separation's CMB map as
+``m = s_cmb + n_eff``, ``n_eff ~ N(0, N)``; a *hand-off* is the choice of ``N``.  Each is one
+entry of :data:`HANDOFFS`: a name, a one-line summary, and a function of the exact posterior
+that returns the per-unit covariance blocks (U, P, P) in uK_CMB^2.  The separation computes every
+registered hand-off and writes each as its own covariance file
+(:func:`fgbias.products.covariance_filename`); ``fgbias likelihood --noise NAME`` and
+``fgbias paper --noise NAME`` choose.  A new hand-off is one more :func:`register` call.
+
+``marginal``
+    The index-marginalized posterior covariance ``Cov_post(a_cmb | d)``: the paper's recipe
+    (Commander's CMB posterior from the Gibbs chain).  Calibrated for skies whose indices are
+    drawn from the index prior; conservative for skies that sit at the prior means, where it
+    biases r low (issue 8; ``docs/handoff.md``).
+``response`` (default)
+    The frequentist covariance of the posterior-mean map over noise realizations, to first
+    order: ``J W^-1 J^T`` with ``J = dE[a_cmb | d]/dd = Cov_post(a_cmb, A(beta) a) W``
+    (:mod:`fgbias.separation.response`).  It is the map's error about its own mean, so the
+    foreground residual (the mean's offset from the truth that a wrong model leaves) stays
+    where the study measures it: in the bias.
+
+Choice of default: by the ensembles of ``docs/handoff.md`` (tests 1 and 2, r = 0 and 0.1,
+20+ realizations): ``response`` returns the input r within the acceptance of issue 8, ``marginal``
+does not.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Handoff", "HANDOFFS", "DEFAULT_HANDOFF", "register", "get_handoff", "handoff_names"]
+
+
+@dataclass(frozen=True)
+class Handoff:
+    """One hand-off method.
+
+    Attributes
+    ----------
+    name : str
+        Its name on the command line and in files (``cmb_cov_<name>.h5``; ``marginal`` is
+        ``cmb_cov.h5``).
+    summary : str
+        One line for ``separation.json`` and the report.
+    compute : callable
+        ``(model, unit_data, posterior) -> (U, P, P)`` covariance blocks in uK_CMB^2 from the
+        exact posterior (:class:`fgbias.separation.exact.UnitPosterior`).
+    needs_exact : bool
+        Whether it needs the exact posterior's grids (not available beyond 3 free parameters
+        per unit).
+    """
+
+    name: str
+    summary: str
+    compute: Callable[..., np.ndarray]
+    needs_exact: bool = True
+
+
+HANDOFFS: dict[str, Handoff] = {}
+#: The hand-off ``fgbias likelihood`` and ``fgbias paper`` use unless told otherwise.
+DEFAULT_HANDOFF = "response"
+
+
+def register(h: Handoff) -> Handoff:
+    """Add a hand-off to :data:`HANDOFFS` (names are unique)."""
+    if h.name in HANDOFFS:
+        raise ValueError(f"hand-off {h.name!r} is registered already")
+    HANDOFFS[h.name] = h
+    return h
+
+
+def handoff_names() -> tuple[str, ...]:
+    return tuple(HANDOFFS)
+
+
+def get_handoff(name: str) -> Handoff:
+    """The registered hand-off ``name``; a ConfigError naming the choices otherwise."""
+    from fgbias.errors import ConfigError
+
+    if name not in HANDOFFS:
+        raise ConfigError(f"unknown hand-off (--noise) {name!r}: choose {', '.join(HANDOFFS)}")
+    return HANDOFFS[name]
+
+
+def _marginal(sm, data, post) -> np.ndarray:
+    return post.cmb_cov
+
+
+def _response(sm, data, post) -> np.ndarray:
+    from fgbias.separation.response import response_covariance
+
+    return response_covariance(sm, data, post)[1]
+
+
+register(Handoff("marginal", "index-marginalized posterior covariance of the CMB (the paper's recipe)", _marginal,
+                 needs_exact=False))
+register(Handoff("response", "linear-response (frequentist) covariance of the posterior-mean CMB map, "
+                             "J W^-1 J^T with J = Cov_post(a_cmb, A a) W", _response))

@@ -1,0 +1,142 @@
+"""Frequentist error covariance of the posterior-mean CMB map: the linear response to the data.
+
+Why
+---
+The likelihood of r treats the separated CMB map ``m`` as ``m = s_cmb + n_eff`` with
+``n_eff ~ N(0, N)``: ``N`` must be the covariance of the map's error over *noise realizations*
+(the sky held fixed).  The index-marginalized posterior covariance (the paper's recipe,
+``'marginal'``) is that only for skies drawn from the index prior: it contains the prior's
+assertion that each pixel's index scatters by the prior width, which the paper's skies (uniform
+indices at the prior means) do not do, so in low signal-to-noise pixels it overstates the map's
+error (chi^2/n of the map ~0.78, r biased low; issue 8).
+
+Derivation
+----------
+For one unit (parameter set) with elements ``e`` (pixel and Stokes), channels ``c``, data
+``d_ec`` (uK_RJ), inverse noise variances ``w_ec`` and model ``s_ec(theta) = [A(beta) a_e]_c``
+(``theta = (beta, a)``), the Gaussian likelihood gives::
+
+    d/d d_ec  ln p(d | theta) = w_ec (s_ec(theta) - d_ec)
+
+and, since ``d_ec`` does not depend on ``theta``, the derivative of any posterior mean is a
+posterior covariance (the posterior is an exponential family in ``d``)::
+
+    J_{e, e'c} = d E[a_cmb,e | d] / d d_e'c = w_e'c Cov_post(a_cmb,e , s_e'c) .
+
+To first order in the noise the posterior mean moves by ``J n``, so its covariance over noise
+realizations is ``J W^-1 J^T``::
+
+    N_resp[e, f] = sum_{e', c} K[e, e'c] w_e'c K[f, e'c],   K[e, e'c] = Cov_post(a_cmb,e , s_e'c)
+
+The covariance is computed exactly (no sampling) by the law of total covariance on the exact
+sampler's grid, with ``x(beta) = M^-1 e_cmb`` the CMB column of the conditional amplitude
+covariance ``M^-1`` (``M = A^T W A``) and hats the conditional means::
+
+    K[e, e'c] = delta_ee' E_beta[ (A(beta) x(beta))_c ] + Cov_beta( a_hat_cmb,e(beta) , s_hat_e'c(beta) ).
+
+Checks: at fixed indices ``K = A M^-1 e_cmb`` and ``N_resp = (M^-1)_cmb,cmb``, the GLS variance
+(the marginal covariance then agrees); against a parametric bootstrap of the whole separation
+(tests/separation/test_response.py).  Like the marginal covariance it is diagonal per pixel and
+Stokes parameter with independent Q/U indices, 2x2 per pixel with common Q/U indices, and a dense
+block per patch otherwise; it does not depend on the CMB amplitude (flat CMB prior), so the r = 0
+and r = 0.1 skies of one seed share it up to their different data.
+
+What it is not: the error about the *truth*.  ``E[m] - s_cmb`` (the foreground residual that the
+posterior's shrinkage towards the prior leaves, and the whole point of the mismatch cases) is not
+in it; it is the bias the study measures.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fgbias.separation import grid as G
+from fgbias.separation import linalg
+from fgbias.separation.model import SeparationModel
+
+__all__ = ["response_covariance"]
+
+
+def _mix(cols: list[np.ndarray], amps: list[np.ndarray]) -> np.ndarray:
+    """``sum_k A_ck a_k`` as (U, *grid, P, C) from columns (U|1, *grid, C) and amplitudes (U, *grid, P)."""
+    out = 0.0
+    for col, a in zip(cols, amps):
+        out = out + col[..., None, :] * a[..., None]
+    return out
+
+
+def _unit_response(sm: SeparationModel, data, lo: np.ndarray, hi: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Posterior mean (U, P) and response covariance (U, P, P) of one batch of units on their grids."""
+    u, dim = lo.shape
+    nodes = G.axis_nodes(lo, hi, n)
+    cols = [linalg._full(c, dim) for c in sm.columns(nodes)]
+    cond = linalg.Conditional(cols, data.wT, data.wdT, data.dwd, data.sum_ln_w, rank=dim)
+    from fgbias.separation.exact import _log_prior_grid
+
+    shape = (u,) + (n,) * dim
+    lnp = np.broadcast_to(cond.log_like_elements().sum(axis=-1) + _log_prior_grid(sm, nodes), shape)
+    lnp = np.where(np.isfinite(lnp), lnp, -np.inf)
+    p, _ = G.normalized_weights(lnp, G.log_trapezoid_weights(lo, hi, n))  # (U, Gn)
+    ok = p > 0
+    k = cond.k
+    p_el = data.n_elem
+    # conditional means of all amplitudes and the model sky they make, per node
+    a_hat = [np.broadcast_to(a, shape + (p_el,)) for a in cond.mean()]
+    s_hat = _mix(cols, a_hat).reshape(u, p.shape[1], p_el, -1)  # (U, Gn, P, C)
+    cmb = a_hat[-1].reshape(u, p.shape[1], p_el)
+    # x = M^-1 e_cmb: forward solve of e_cmb gives (0, .., 0, 1/L_KK), then the backward solve
+    zero = np.zeros_like(cond.inv_diag[-1])
+    x = linalg.backward(cond.L, cond.inv_diag, [zero] * (k - 1) + [cond.inv_diag[-1]])
+    pw = cond.pw
+    h = _mix(cols, [np.broadcast_to(xi, shape + (pw,)) for xi in x]).reshape(u, p.shape[1], pw, -1)  # (U, Gn, Pw, C)
+    # nodes of zero weight may hold NaN (a failed factorization): drop them before the sums
+    s_hat = np.where(ok[..., None, None], s_hat, 0.0)
+    cmb = np.where(ok[..., None], cmb, 0.0)
+    h = np.where(ok[..., None, None], h, 0.0)
+    mean = np.einsum("ug,ugp->up", p, cmb)
+    s_bar = np.einsum("ug,ugpc->upc", p, s_hat)
+    dc = cmb - mean[:, None, :]
+    ds = s_hat - s_bar[:, None]
+    # K[u, e, f, c] = Cov_beta(a_hat_e, s_hat_fc) + delta_ef E_beta[h_ec]
+    kk = np.einsum("ug,uge,ugfc->uefc", p, dc, ds)
+    h_mean = np.broadcast_to(np.einsum("ug,ugpc->upc", p, h), (u, p_el, kk.shape[-1]))
+    idx = np.arange(p_el)
+    kk[:, idx, idx, :] += h_mean
+    w = np.broadcast_to(np.swapaxes(data.wT, 1, 2), (u, p_el, kk.shape[-1]))  # (U, P, C)
+    cov = np.einsum("uefc,ufc,ugfc->ueg", kk, w, kk)
+    return mean, cov
+
+
+def response_covariance(sm: SeparationModel, data, post, target: int = 4_000_000) -> tuple[np.ndarray, np.ndarray]:
+    """The linear-response covariance of the posterior-mean CMB of every unit (see the module docstring).
+
+    Parameters
+    ----------
+    sm : SeparationModel
+    data : fgbias.separation.exact.UnitData
+    post : fgbias.separation.exact.UnitPosterior
+        The exact sampler's result: its final grids are reused (the nodes are evaluated again).
+    target : int
+        Rough bound on the (units x nodes x elements x channels) temporaries per batch.
+
+    Returns
+    -------
+    mean : ndarray (U, P)
+        The posterior mean on the same grids (equals ``post.cmb_mean``; returned as a check), uK_CMB.
+    cov : ndarray (U, P, P)
+        ``J W^-1 J^T``, uK_CMB^2.
+    """
+    u, p_el = data.n_units, data.n_elem
+    mean = np.empty((u, p_el))
+    cov = np.empty((u, p_el, p_el))
+    dim = sm.n_dim
+    c = data.wT.shape[1]
+    for g in post.grids:
+        n = g.n if dim else 1
+        per = max(1, n**dim) * p_el * max(p_el, c) * c
+        chunk = int(max(1, target // per))
+        for start in range(0, g.index.size, chunk):
+            sl = slice(start, min(g.index.size, start + chunk))
+            idx = g.index[sl]
+            mean[idx], cov[idx] = _unit_response(sm, data.take(idx), g.lo[sl], g.hi[sl], n)
+    return mean, cov

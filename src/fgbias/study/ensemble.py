@@ -1,0 +1,146 @@
+"""Ensemble statistics of a study: is r unbiased, are its intervals calibrated (issue 8)?
+
+For every (case, input r, hand-off) of a study with N realizations (``fgbias paper
+--realizations N --noise response,marginal --cases 1,2``), from the per-realization r summaries
+(:mod:`fgbias.likelihood.summary`) and diagnostics (:mod:`fgbias.study.diagnostics`):
+
+``r_mean``, ``r_mean_se``, ``r_scatter``
+    mean over realizations of the posterior mean of r, its standard error
+    ``scatter / sqrt(N)``, and the scatter (sample standard deviation, ddof = 1);
+``r_ml``, ``r_ml_se``, ``r_ml_scatter``
+    the same for the maximum-likelihood r (unrestricted by the r >= 0 prior, hence unbiased at
+    r = 0 when the likelihood is);
+``sigma_mean``
+    mean posterior standard deviation; ``bias_in_sigma = (r_mean - r_in) / sigma_mean``;
+``coverage68``, ``coverage95``
+    fraction of realizations whose central 68% / 95% posterior interval contains r_in (only
+    for r_in > 0: with the prior r >= 0 a central interval never contains 0), and the same for
+    the likelihood-ratio intervals (``lr_coverage68``, ``lr_coverage95``, any r_in); binomial
+    standard error at the nominal rate ``sqrt(p (1 - p) / N)``;
+``spurious_2sigma``
+    (r_in = 0) fraction of realizations with a 2-sigma detection (``detection_sigma >= 2``, the
+    lower end of the 95% likelihood-ratio interval above 0), nominally 2.3% for a Gaussian
+    likelihood, with its binomial error;
+``chi2_per_n``
+    mean and standard error of the map's chi2/n under ``S(r_in) + N`` (expected
+    ``1 +- sqrt(2/n)`` per realization);
+``z2_bins``
+    the mean over realizations of the standardized residuals' ``<z^2>`` per foreground S/N bin;
+``checks``
+    the acceptance of issue 8 evaluated on these numbers: ``unbiased`` (|r_mean - r_in| < 2 SE
+    and < 0.2 sigma; r_in > 0), ``coverage68_ok`` (within 2 binomial SE of 0.68), ``spurious_ok``
+    (r_in = 0: at most 5% within 2 binomial SE), ``chi2_ok`` (mean chi2/n within 2 SE of 1).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+#: Nominal rate of spurious detections tolerated (issue 8) and the coverage tested.
+SPURIOUS_MAX = 0.05
+
+
+def _mean_se(v) -> tuple[float, float | None, float | None]:
+    v = np.asarray(v, dtype=float)
+    if v.size < 2:
+        return float(v.mean()), None, None
+    sd = float(np.std(v, ddof=1))
+    return float(v.mean()), sd / math.sqrt(v.size), sd
+
+
+def _inside(interval, x: float) -> bool:
+    lo, hi = interval
+    lo = -math.inf if lo is None else lo
+    hi = math.inf if hi is None else hi
+    return bool(lo <= x <= hi)
+
+
+def cell_statistics(r_in: float, summaries: list[dict], diagnostics: list[dict]) -> dict:
+    """Ensemble statistics of one (case, r_in, hand-off) from its N per-realization records."""
+    n = len(summaries)
+    out: dict = {"realizations": n, "r_input": r_in}
+    out["r_mean"], out["r_mean_se"], out["r_scatter"] = _mean_se([s["mean"] for s in summaries])
+    out["r_ml"], out["r_ml_se"], out["r_ml_scatter"] = _mean_se([s["ml"] for s in summaries])
+    out["sigma_mean"] = float(np.mean([s["sigma"] for s in summaries]))
+    out["bias_in_sigma"] = (out["r_mean"] - r_in) / out["sigma_mean"]
+    out["ml_bias_in_sigma"] = (out["r_ml"] - r_in) / out["sigma_mean"]
+
+    def rate(flags, p0):
+        k = float(np.mean(flags))
+        return k, math.sqrt(p0 * (1 - p0) / n)
+
+    for p0, key in ((0.68, "68"), (0.95, "95")):
+        out[f"lr_coverage{key}"], out[f"coverage{key}_se"] = rate(
+            [_inside(s[f"lr_interval{key}"], r_in) for s in summaries], p0)
+        if r_in > 0:
+            out[f"coverage{key}"] = rate([_inside(s[f"interval{key}"], r_in) for s in summaries], p0)[0]
+    if r_in == 0:
+        out["spurious_2sigma"], out["spurious_2sigma_se"] = rate([s["detection_sigma"] >= 2.0 for s in summaries],
+                                                                  SPURIOUS_MAX)
+    out["chi2_per_n"], out["chi2_per_n_se"], out["chi2_per_n_scatter"] = _mean_se([d["chi2_per_n"] for d in diagnostics])
+    out["chi2_per_n_expected_sd"] = diagnostics[0]["chi2_per_n_expected_sd"]
+    out["z2_mean"] = float(np.mean([d["z2_mean"] for d in diagnostics]))
+    bins = []
+    for j, b in enumerate(diagnostics[0]["z2_bins"]):
+        vals = [d["z2_bins"][j]["z2_mean"] for d in diagnostics if d["z2_bins"][j]["z2_mean"] is not None]
+        zs = [d["z2_bins"][j]["z_mean"] for d in diagnostics if d["z2_bins"][j]["z_mean"] is not None]
+        bins.append({"snr_lo": b["snr_lo"], "snr_hi": b["snr_hi"],
+                     "count_per_map": float(np.mean([d["z2_bins"][j]["count"] for d in diagnostics])),
+                     "z2_mean": float(np.mean(vals)) if vals else None, "z_mean": float(np.mean(zs)) if zs else None})
+    out["z2_bins"] = bins
+    checks = {}
+    if n >= 2:
+        if r_in > 0:
+            err = abs(out["r_mean"] - r_in)
+            checks["unbiased"] = bool(err < 2 * out["r_mean_se"] and err < 0.2 * out["sigma_mean"])
+            checks["coverage68_ok"] = bool(abs(out["coverage68"] - 0.68) <= 2 * out["coverage68_se"])
+        else:
+            checks["spurious_ok"] = bool(out["spurious_2sigma"] <= SPURIOUS_MAX + 2 * out["spurious_2sigma_se"])
+        checks["chi2_ok"] = bool(abs(out["chi2_per_n"] - 1.0) < 2 * out["chi2_per_n_se"])
+    out["checks"] = checks
+    return out
+
+
+def ensemble_statistics(cfg, cells, results) -> list[dict]:
+    """One record per (case, input r, hand-off) of a study (see the module docstring)."""
+    by = {(c.case, c.r, c.realization): c for c in cells}
+    out = []
+    for r in cfg.r_inputs:
+        for cid in cfg.cases:
+            mine = [by[(cid, r, k)] for k in range(cfg.realizations)]
+            for noise in cfg.noise:
+                summ = [results[c.like_r_by[noise].key].summary for c in mine]
+                diag = [results[c.diagnose_by[noise].key].summary for c in mine]
+                out.append({"case": cid, "noise": noise, **cell_statistics(float(r), summ, diag)})
+    return out
+
+
+def _f(v, fmt="{:.3f}") -> str:
+    return "—" if v is None else fmt.format(v)
+
+
+def ensemble_markdown(stats: list[dict]) -> str:
+    """The ensemble statistics as two Markdown tables (r, then the residuals by foreground S/N)."""
+    lines = ["| case | r_in | hand-off | N | <r> ± SE | scatter | <σ> | bias/σ | <r_ML> ± SE | 68% cov. | 95% cov. "
+             "| LR 68% | spurious 2σ | χ²/n ± SE | checks |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for s in stats:
+        checks = ", ".join(f"{k} {'✓' if v else '✗'}" for k, v in s["checks"].items())
+        lines.append(
+            f"| {s['case']} | {s['r_input']:g} | {s['noise']} | {s['realizations']} "
+            f"| {s['r_mean']:.4f} ± {_f(s['r_mean_se'], '{:.4f}')} | {_f(s['r_scatter'], '{:.4f}')} | {s['sigma_mean']:.4f} "
+            f"| {s['bias_in_sigma']:+.2f} | {s['r_ml']:.4f} ± {_f(s['r_ml_se'], '{:.4f}')} "
+            f"| {_f(s.get('coverage68'), '{:.2f}')} | {_f(s.get('coverage95'), '{:.2f}')} | {s['lr_coverage68']:.2f} "
+            f"| {_f(s.get('spurious_2sigma'), '{:.2f}')} | {s['chi2_per_n']:.4f} ± {_f(s['chi2_per_n_se'], '{:.4f}')} "
+            f"| {checks} |")
+    edges = stats[0]["z2_bins"] if stats else []
+    head = " | ".join(f"S/N {b['snr_lo']:g}-{b['snr_hi']:g}" for b in edges)
+    lines += ["", "Mean z² of the CMB map's standardized residuals (m - truth)/sqrt(N), by foreground S/N "
+              "(1 = calibrated; elements per map in brackets):", "",
+              f"| case | r_in | hand-off | all | {head} |", "|---|---|---|---|" + "---|" * len(edges)]
+    for s in stats:
+        cells = " | ".join(f"{_f(b['z2_mean'])} ({b['count_per_map']:.0f})" for b in s["z2_bins"])
+        lines.append(f"| {s['case']} | {s['r_input']:g} | {s['noise']} | {s['z2_mean']:.3f} | {cells} |")
+    return "\n".join(lines) + "\n"
