@@ -54,7 +54,7 @@ from fgbias.separation import grid as G
 from fgbias.separation import linalg
 from fgbias.separation.model import SeparationModel
 
-__all__ = ["response_covariance"]
+__all__ = ["response_covariance", "posterior_mean_sky"]
 
 
 def _mix(cols: list[np.ndarray], amps: list[np.ndarray]) -> np.ndarray:
@@ -65,8 +65,9 @@ def _mix(cols: list[np.ndarray], amps: list[np.ndarray]) -> np.ndarray:
     return out
 
 
-def _unit_response(sm: SeparationModel, data, lo: np.ndarray, hi: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Posterior mean (U, P) and response covariance (U, P, P) of one batch of units on their grids."""
+def _unit_response(sm: SeparationModel, data, lo: np.ndarray, hi: np.ndarray, n: int):
+    """Posterior mean (U, P), response covariance (U, P, P) and posterior-mean model sky (U, P, C)
+    of one batch of units on their grids."""
     u, dim = lo.shape
     nodes = G.axis_nodes(lo, hi, n)
     cols = [linalg._full(c, dim) for c in sm.columns(nodes)]
@@ -104,7 +105,26 @@ def _unit_response(sm: SeparationModel, data, lo: np.ndarray, hi: np.ndarray, n:
     kk[:, idx, idx, :] += h_mean
     w = np.broadcast_to(np.swapaxes(data.wT, 1, 2), (u, p_el, kk.shape[-1]))  # (U, P, C)
     cov = np.einsum("uefc,ufc,ugfc->ueg", kk, w, kk)
-    return mean, cov
+    return mean, cov, s_bar
+
+
+def _over_grids(sm: SeparationModel, data, post, target: int):
+    """``_unit_response`` over every grid group of ``post``, in batches; arrays in unit order."""
+    u, p_el = data.n_units, data.n_elem
+    c = data.wT.shape[1]
+    mean = np.empty((u, p_el))
+    cov = np.empty((u, p_el, p_el))
+    sky = np.empty((u, p_el, c))
+    dim = sm.n_dim
+    for g in post.grids:
+        n = g.n if dim else 1
+        per = max(1, n**dim) * p_el * max(p_el, c) * c
+        chunk = int(max(1, target // per))
+        for start in range(0, g.index.size, chunk):
+            sl = slice(start, min(g.index.size, start + chunk))
+            idx = g.index[sl]
+            mean[idx], cov[idx], sky[idx] = _unit_response(sm, data.take(idx), g.lo[sl], g.hi[sl], n)
+    return mean, cov, sky
 
 
 def response_covariance(sm: SeparationModel, data, post, target: int = 4_000_000) -> tuple[np.ndarray, np.ndarray]:
@@ -126,17 +146,11 @@ def response_covariance(sm: SeparationModel, data, post, target: int = 4_000_000
     cov : ndarray (U, P, P)
         ``J W^-1 J^T``, uK_CMB^2.
     """
-    u, p_el = data.n_units, data.n_elem
-    mean = np.empty((u, p_el))
-    cov = np.empty((u, p_el, p_el))
-    dim = sm.n_dim
-    c = data.wT.shape[1]
-    for g in post.grids:
-        n = g.n if dim else 1
-        per = max(1, n**dim) * p_el * max(p_el, c) * c
-        chunk = int(max(1, target // per))
-        for start in range(0, g.index.size, chunk):
-            sl = slice(start, min(g.index.size, start + chunk))
-            idx = g.index[sl]
-            mean[idx], cov[idx] = _unit_response(sm, data.take(idx), g.lo[sl], g.hi[sl], n)
+    mean, cov, _ = _over_grids(sm, data, post, target)
     return mean, cov
+
+
+def posterior_mean_sky(sm: SeparationModel, data, post, target: int = 4_000_000) -> np.ndarray:
+    """``E[A(beta) a | d]`` per unit, element and channel (U, P, C) in uK_RJ: the fitted sky
+    (what a parametric bootstrap re-simulates noise around)."""
+    return _over_grids(sm, data, post, target)[2]

@@ -27,6 +27,8 @@ def paper_cmd(
                                                                  "(default response); others (e.g. marginal) are computed "
                                                                  "side by side", show_default=False)] = None,
     no_tau: Annotated[bool, typer.Option("--no-tau", help="skip the tau likelihood (r-only ensembles)")] = False,
+    r_inputs: Annotated[Optional[str], typer.Option("--r-inputs", help="comma-separated input r of the skies (default 0,0.1)",
+                                                    show_default=False)] = None,
 ) -> None:
     """Run every case of the paper's Table 1 for r = 0 and 0.1: table, figures, report."""
     from fgbias.config import CASE_ORDER
@@ -40,6 +42,13 @@ def paper_cmd(
         executor = "dask"
     ids = tuple(CASE_ORDER) if cases is None else tuple(c.strip() for c in cases.split(",") if c.strip())
     kw = dict(cases=ids, realizations=realizations, seed=seed, sampler=sampler, tau_likelihood=not no_tau)
+    if r_inputs is not None:
+        try:
+            kw["r_inputs"] = tuple(float(x) for x in r_inputs.split(",") if x.strip())
+        except ValueError:
+            raise ConfigError(f"--r-inputs must be comma-separated numbers, got {r_inputs!r}") from None
+        if not kw["r_inputs"] or any(not (0 <= x < 10) for x in kw["r_inputs"]):
+            raise ConfigError(f"--r-inputs must be one or more values in [0, 10), got {r_inputs!r}")
     if noise is not None:
         kw["noise"] = tuple(n.strip() for n in noise.split(",") if n.strip())
     if nside is not None:

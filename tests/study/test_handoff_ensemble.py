@@ -1,0 +1,97 @@
+"""The hand-off's calibration over an ensemble, through the study harness (issue 8).
+
+The fast variant (default suite): test 1 (matched model, uniform indices at the prior means)
+at Nside 8, 8 realizations, r = 0 and 0.1, both hand-offs side by side on the same maps, through
+``run_paper`` (executors, cache, ``ensemble.json``).  It checks that
+
+* the default hand-off (``response``) gives an unbiased maximum-likelihood r at input 0.1
+  (within 2 standard errors), a map chi2/n under ``S(r_in) + N`` within its per-map scatter
+  ``sqrt(2/n)`` of 1, standardized residuals with <z^2> within 5% of 1, and no excess of
+  spurious 2-sigma detections at r = 0;
+* the paper's ``marginal`` hand-off fails the same checks on the same maps (r low by more than
+  3 standard errors, chi2/n below 1 by more than 3 sqrt(2/n)): the test has the power to catch
+  the miscalibration it guards against.
+
+The slow variant is the acceptance run at Nside 16 with 20 realizations (its output is in
+docs/results/handoff_ensemble_nside16.md).
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from fgbias.study.paper import StudyConfig, quick_config, run_paper
+
+
+def _stats(res, case, r_in, noise):
+    (s,) = [x for x in res["ensemble"] if x["case"] == case and x["r_input"] == r_in and x["noise"] == noise]
+    return s
+
+
+def _print(res):
+    for s in res["ensemble"]:
+        print(f"\n[{s['case']} r={s['r_input']:g} {s['noise']}] N={s['realizations']} r_mean {s['r_mean']:.4f} +- "
+              f"{s['r_mean_se']:.4f}, r_ml {s['r_ml']:.4f} +- {s['r_ml_se']:.4f}, sigma {s['sigma_mean']:.4f}, "
+              f"cov68 {s.get('coverage68')}, spurious {s.get('spurious_2sigma')}, chi2/n {s['chi2_per_n']:.4f} +- "
+              f"{s['chi2_per_n_se']:.4f}, z2 {s['z2_mean']:.3f}")
+
+
+@pytest.fixture(scope="module")
+def ensemble(tmp_path_factory):
+    cfg = quick_config(cases=("1",), realizations=8, noise=("response", "marginal"), tau_likelihood=False, samples=0)
+    res = run_paper(tmp_path_factory.mktemp("ens") / "study", cfg, executor="local", workers=2, progress=False)
+    _print(res)
+    return res
+
+
+def test_response_is_calibrated(ensemble):
+    s = _stats(ensemble, "1", 0.1, "response")
+    sd = s["chi2_per_n_expected_sd"]
+    assert abs(s["r_ml"] - 0.1) < 2 * s["r_ml_se"]
+    assert abs(s["chi2_per_n"] - 1) < sd
+    assert abs(s["z2_mean"] - 1) < 0.05
+    s0 = _stats(ensemble, "1", 0.0, "response")
+    assert abs(s0["r_ml"]) < 2 * s0["r_ml_se"]
+    assert s0["checks"]["spurious_ok"]
+
+
+def test_marginal_fails_the_same_checks(ensemble):
+    s = _stats(ensemble, "1", 0.1, "marginal")
+    sd = s["chi2_per_n_expected_sd"]
+    assert 0.1 - s["r_ml"] > 3 * s["r_ml_se"]
+    assert 1 - s["chi2_per_n"] > 3 * sd
+    assert not s["checks"]["unbiased"]
+
+
+def test_ensemble_table_and_defaults(ensemble):
+    rows = ensemble["rows"]
+    assert StudyConfig().noise == ("response",)
+    r1 = [r for r in rows if r["r_input"] == 0.1][0]
+    assert r1["noise"] == "response"
+    assert set(r1["by_noise"]) == {"response", "marginal"}
+    assert r1["r_mean"] == r1["by_noise"]["response"]["r_mean"]
+    assert r1["tau_mean"] is None  # --no-tau
+    assert all(math.isfinite(s["r_mean"]) for s in ensemble["ensemble"])
+
+
+@pytest.mark.slow
+def test_nside16_acceptance(tmp_path):
+    """Issue 8's acceptance run: tests 1 and 2, r = 0 and 0.1, 20 realizations, Nside 16, both hand-offs.
+
+    About 40 minutes on 2 cores (each r likelihood is a dense n = 4546 factorization).  The
+    default hand-off must meet every check on both baselines; the marginal one must fail them.
+    """
+    cfg = StudyConfig(cases=("1", "2"), realizations=20, noise=("response", "marginal"), tau_likelihood=False)
+    res = run_paper(tmp_path / "study", cfg, executor="local", workers=2, progress=False)
+    _print(res)
+    for case in ("1", "2"):
+        s = _stats(res, case, 0.1, "response")
+        err = abs(s["r_ml"] - 0.1)
+        assert err < 2 * s["r_ml_se"] and err < 0.2 * s["sigma_mean"]
+        assert s["checks"]["coverage68_ok"]
+        assert abs(s["chi2_per_n"] - 1) < s["chi2_per_n_expected_sd"]
+        assert _stats(res, case, 0.0, "response")["checks"]["spurious_ok"]
+        m = _stats(res, case, 0.1, "marginal")
+        assert 0.1 - m["r_ml"] > 3 * m["r_ml_se"]
