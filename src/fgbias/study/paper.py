@@ -188,7 +188,10 @@ def _se(v) -> float | None:
 def _r_columns(per: list[dict], base: list[dict] | None) -> dict:
     """The r columns of a row from per-realization r summaries (and the baseline's, paired)."""
     rb = [(s["mean"] - b["mean"]) / s["sigma"] for s, b in zip(per, base)] if base is not None else []
-    avg = lambda key: float(np.mean([s[key] for s in per]))  # noqa: E731
+
+    def avg(key: str) -> float:
+        return float(np.mean([s[key] for s in per]))
+
     return {"r_mean": avg("mean"), "r_sigma": avg("sigma"), "r_upper95": avg("upper95"), "r_ml": avg("ml"),
             "r_detection_sigma": avg("detection_sigma"),
             # detached: zero outside the 1-sigma likelihood-ratio interval, L(0) < exp(-1/2) L_max
