@@ -52,6 +52,23 @@ def _read_inputs(sepdir: Path, mask_path: Path | None, noise: str = "marginal"):
     return cmb, cov, mask, mpath
 
 
+def _choose_noise(sepdir: Path, noise: str | None, default: str) -> tuple[str, str | None]:
+    """The hand-off to use, and a note when the default's covariance is absent.
+
+    Without ``--noise`` the default hand-off is used where the folder has its covariance; a
+    folder with only ``cmb_cov.h5`` (written by another code, or by an fgbias older than the
+    hand-offs) is read as it is, and the note says so (it is printed and kept in the summary).
+    """
+    from fgbias.products import covariance_filename
+
+    if noise is not None:
+        return noise, None
+    if (sepdir / covariance_filename(default)).is_file() or not (sepdir / covariance_filename("marginal")).is_file():
+        return default, None
+    return "marginal", (f"{sepdir} has no {covariance_filename(default)}: its {covariance_filename('marginal')} "
+                        f"is used as N (as --noise marginal)")
+
+
 def _write_csv(path: Path, header: list[str], columns: list[np.ndarray], comment: str) -> None:
     with open(path, "w", newline="") as fh:
         fh.write(f"# {comment}\n")
@@ -95,7 +112,7 @@ def run_likelihood(
     if int(points) < 3:
         raise ConfigError(f"--points must be at least 3, got {points}")
     r_grid = None if r_max is None else default_r_grid(r_max, points)
-    noise = DEFAULT_HANDOFF if noise is None else noise
+    noise, fallback = _choose_noise(Path(sepdir), noise, DEFAULT_HANDOFF)
     get_handoff(noise)
 
     cmb, cov, mk, mpath = _read_inputs(Path(sepdir), mask, noise)
@@ -127,6 +144,8 @@ def run_likelihood(
         cols, header = [rr.ravel(), tt.ravel(), surf.lnl.ravel(), post.ravel()], ["r", "tau", "lnL", "posterior"]
         comment = "2-D (r, tau) likelihood; lnL natural log; posterior density per unit r per unit tau (flat prior, r >= 0)"
     summary["noise"] = noise
+    if fallback:
+        summary["noise_note"] = fallback
     summary["inputs"] = inputs
     summary["units"] = {"r": "dimensionless", "tau": "dimensionless", "maps": "uK_CMB", "covariance": "uK_CMB^2"}
     summary["provenance"] = provenance(stage="likelihood")
@@ -160,6 +179,8 @@ def likelihood_cmd(
     """Exact pixel likelihood of r and/or tau from a separation's CMB map and covariance."""
     s = run_likelihood(sepdir, param, out, tau=tau, r=r, r_max=r_max, points=points,
                        regularization=regularization, mask=mask, overwrite=overwrite, noise=noise)
+    if s.get("noise_note"):
+        typer.echo(f"note: {s['noise_note']}", err=True)
     typer.echo(f"wrote {out}: " + _one_line(s))
 
 

@@ -1,0 +1,63 @@
+"""The hand-off from the command line: files written, --noise chosen, refused, or defaulted."""
+
+from __future__ import annotations
+
+import json
+
+import h5py
+import pytest
+
+from fgbias.cli import main
+from fgbias.separation.handoff import DEFAULT_HANDOFF, HANDOFFS
+
+
+@pytest.fixture(scope="module")
+def sepdir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("handoff")
+    assert main(["simulate", "--test", "1", "--nside", "4", "--r", "0.1", "--seed", "3", "--out", str(root / "sim")]) == 0
+    assert main(["separate", str(root / "sim"), "--out", str(root / "sep"), "--samples", "0"]) == 0
+    return root / "sep"
+
+
+def test_separation_writes_every_handoff(sepdir):
+    summary = json.loads((sepdir / "separation.json").read_text())
+    assert set(summary["handoffs"]) == set(HANDOFFS)
+    for name, entry in summary["handoffs"].items():
+        with h5py.File(sepdir / entry["file"]) as h5:
+            assert h5.attrs["handoff"] == name and h5.attrs["unit"] == "uK_CMB^2"
+
+
+def test_likelihood_uses_the_default_and_each_named_handoff(sepdir, tmp_path, capsys):
+    assert DEFAULT_HANDOFF == "response"
+    sig = {}
+    for noise in (None, "response", "marginal"):
+        out = tmp_path / f"like_{noise}"
+        args = ["likelihood", str(sepdir), "--out", str(out)] + ([] if noise is None else ["--noise", noise])
+        assert main(args) == 0
+        s = json.loads((out / "r_summary.json").read_text())
+        assert s["noise"] == (noise or DEFAULT_HANDOFF) and "noise_note" not in s
+        sig[noise] = s["sigma"]
+    assert sig[None] == sig["response"] != sig["marginal"]
+
+
+def test_unknown_or_missing_handoff_is_one_line(sepdir, tmp_path, capsys):
+    assert main(["likelihood", str(sepdir), "--out", str(tmp_path / "x"), "--noise", "bogus"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bogus" in err[0] and "response" in err[0]
+    assert not (tmp_path / "x").exists()
+
+
+def test_folder_with_only_the_posterior_covariance(sepdir, tmp_path, capsys):
+    import shutil
+
+    other = tmp_path / "other"
+    shutil.copytree(sepdir, other)
+    (other / "cmb_cov_response.h5").unlink()
+    # asked for explicitly: refused
+    assert main(["likelihood", str(other), "--out", str(tmp_path / "a"), "--noise", "response"]) == 2
+    assert "cmb_cov_response.h5" in capsys.readouterr().err
+    # by default: the folder's own covariance, and a note that says so
+    assert main(["likelihood", str(other), "--out", str(tmp_path / "b")]) == 0
+    s = json.loads((tmp_path / "b" / "r_summary.json").read_text())
+    assert s["noise"] == "marginal" and "cmb_cov.h5" in s["noise_note"]
+    assert "note:" in capsys.readouterr().err
