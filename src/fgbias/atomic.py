@@ -33,8 +33,13 @@ from typing import Any
 from fgbias.errors import FgbiasError
 
 __all__ = [
+    "MARKER",
+    "FolderInUseError",
     "OutputExistsError",
     "atomic_directory",
+    "check_output",
+    "folder_lock",
+    "is_fgbias_output",
     "atomic_write_bytes",
     "atomic_write_json",
     "atomic_write_text",
@@ -54,12 +59,137 @@ _TEMP_RE = re.compile(
 )
 
 
+#: The file every folder published by :func:`atomic_directory` holds: it is what tells
+#: ``--overwrite`` that a folder was written by fgbias (and so may be replaced).  Its content is
+#: fixed (no time, no pid) so that the cache entries of two runs stay identical.
+MARKER = ".fgbias-output"
+_MARKER_TEXT = '{"format": "fgbias-output/1", "written_by": "fgbias"}\n'
+
+
 class OutputExistsError(FgbiasError):
     """The destination of an atomic directory already exists and may not be replaced."""
 
-    def __init__(self, path: Path) -> None:
-        super().__init__(f"output folder already exists: {path}")
+    def __init__(self, path: Path, reason: str | None = None) -> None:
+        super().__init__(reason or f"output folder already exists: {path} (give --overwrite to replace it)")
         self.path = Path(path)
+
+
+class FolderInUseError(FgbiasError):
+    """Another live fgbias process holds the lock of a folder."""
+
+
+def is_fgbias_output(path: Path | str) -> bool:
+    """True if ``path`` is a real folder (not a symlink) that fgbias published (holds :data:`MARKER`)."""
+    path = Path(path)
+    return path.is_dir() and not path.is_symlink() and (path / MARKER).is_file()
+
+
+def _nearest_existing(path: Path) -> Path:
+    p = path
+    while not (p.exists() or p.is_symlink()) and p != p.parent:
+        p = p.parent
+    return p
+
+
+def check_output(final_dir: Path | str, overwrite: bool = False, inputs: tuple = ()) -> Path:
+    """Refuse, before anything is computed or written, an output folder that cannot be used.
+
+    Checks, without touching the file system:
+
+    * the name is usable and the folder could be created (its nearest existing ancestor is a
+      folder this process may write in);
+    * the folder does not exist, or ``overwrite`` is given and it is a folder fgbias wrote
+      (:func:`is_fgbias_output`) -- never a plain file, a symlink or a user's own folder;
+    * with ``overwrite``, it is none of ``inputs`` and contains none of them (replacing it would
+      delete what the command reads).
+
+    Parameters
+    ----------
+    final_dir : Path or str
+        The ``--out`` folder.
+    overwrite : bool
+        ``--overwrite`` was given.
+    inputs : tuple of Path
+        The command's input paths (folders or files).
+
+    Returns
+    -------
+    Path
+        ``final_dir``.
+
+    Raises
+    ------
+    OutputExistsError, FgbiasError
+        With a one-line message naming the path.
+    """
+    final = Path(final_dir)
+    if final.name in ("", ".", ".."):
+        raise FgbiasError(f"not a usable output folder name: {final_dir}")
+    resolved = final.resolve()
+    for inp in inputs:
+        if inp is None:
+            continue
+        ip = Path(inp).resolve()
+        if ip == resolved or resolved in ip.parents:
+            raise FgbiasError(f"--out {final} is (or contains) the command's input {inp}; choose another --out")
+    if final.exists() or final.is_symlink():
+        if not overwrite:
+            raise OutputExistsError(final)
+        if final.is_symlink():
+            raise OutputExistsError(final, f"--out {final} is a symbolic link; --overwrite replaces only a folder "
+                                           "that fgbias wrote")
+        if not final.is_dir():
+            raise OutputExistsError(final, f"--out {final} is a file, not a folder; --overwrite replaces only a "
+                                           "folder that fgbias wrote")
+        if not is_fgbias_output(final):
+            raise OutputExistsError(final, f"--out {final} is a folder that fgbias did not write (no {MARKER}); "
+                                           "--overwrite replaces only fgbias output folders: remove it yourself "
+                                           "or choose another --out")
+    anc = _nearest_existing(final.parent if final.parent != final else final)
+    if not anc.is_dir():
+        raise FgbiasError(f"cannot create output folder {final}: {anc} is not a folder")
+    if not os.access(anc, os.W_OK | os.X_OK):
+        raise FgbiasError(f"cannot create output folder {final}: no permission to write in {anc}")
+    return final
+
+
+@contextlib.contextmanager
+def folder_lock(folder: Path | str, what: str = "folder") -> Iterator[Path]:
+    """Hold an exclusive lock on ``folder`` (an ``flock`` on ``folder/.fgbias.lock``).
+
+    The kernel drops the lock when the holder exits, however it dies, so a lock file left by a
+    killed run never blocks a later one.  The lock file records the holder's pid and host, for
+    the message of the process that is refused.
+
+    Raises
+    ------
+    FolderInUseError
+        Another process holds the lock (raised at once, never waits).
+    """
+    import fcntl
+
+    folder = Path(folder)
+    path = folder / ".fgbias.lock"
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as err:
+        raise FgbiasError(f"cannot create the lock file {path}: {err.strerror}") from None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = ""
+            with contextlib.suppress(OSError, ValueError):
+                holder = os.pread(fd, 200, 0).decode().strip()
+            raise FolderInUseError(
+                f"{what} {folder} is in use by another fgbias process ({holder or 'pid unknown'}); "
+                "wait for it to finish or choose another --out"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
+        yield path
+    finally:
+        os.close(fd)  # releases the flock
 
 
 def _temp_sibling(path: Path, tag: str) -> Path:
@@ -256,7 +386,7 @@ def _publish(tmp: Path, final: Path, overwrite: bool) -> None:
 
 
 @contextlib.contextmanager
-def atomic_directory(final_dir: Path | str, overwrite: bool = False) -> Iterator[Path]:
+def atomic_directory(final_dir: Path | str, overwrite: bool = False, inputs: tuple = ()) -> Iterator[Path]:
     """Build a directory under a temporary name and publish it whole, or not at all.
 
     The caller writes into the yielded temporary directory (a hidden sibling of ``final_dir``,
@@ -270,9 +400,13 @@ def atomic_directory(final_dir: Path | str, overwrite: bool = False) -> Iterator
     final_dir : Path or str
         Destination folder; its parent is created if missing.
     overwrite : bool
-        Replace an existing ``final_dir``: the old one is renamed aside, the new one renamed in,
-        then the old one deleted (a kill between the two renames is repaired by
-        :func:`sweep_stale`, which restores the old copy).
+        Replace an existing ``final_dir``, if fgbias wrote it (:func:`check_output`): the old one
+        is renamed aside, the new one renamed in, then the old one deleted (a kill between the
+        two renames is repaired by :func:`sweep_stale`, which restores the old copy).
+    inputs : tuple of Path
+        The command's inputs, which ``final_dir`` may neither be nor contain.
+
+    The published folder holds the marker :data:`MARKER` (written last, before the rename).
 
     Yields
     ------
@@ -282,20 +416,26 @@ def atomic_directory(final_dir: Path | str, overwrite: bool = False) -> Iterator
     Raises
     ------
     OutputExistsError
-        ``final_dir`` exists (checked before and after the block) and ``overwrite`` is false.
+        ``final_dir`` exists (checked before and after the block) and ``overwrite`` is false,
+        or may not be replaced (:func:`check_output`).
+    FgbiasError
+        ``final_dir`` cannot be created (read-only or impossible path).
     """
     final = Path(final_dir)
-    if final.name in ("", ".", ".."):
-        raise FgbiasError(f"not a usable output folder name: {final_dir}")
-    final.parent.mkdir(parents=True, exist_ok=True)
-    sweep_stale(final.parent, final.name)
-    if not overwrite and (final.exists() or final.is_symlink()):
-        raise OutputExistsError(final)
+    check_output(final, overwrite, inputs)
     tmp = _temp_sibling(final, "tmp")
-    tmp.mkdir()
+    try:
+        final.parent.mkdir(parents=True, exist_ok=True)
+        sweep_stale(final.parent, final.name)
+        tmp.mkdir()
+    except OSError as err:
+        raise FgbiasError(f"cannot create output folder {final}: {err.strerror or err}") from None
     try:
         yield tmp
+        (tmp / MARKER).write_text(_MARKER_TEXT)
         fsync_tree(tmp)
+        if overwrite:
+            check_output(final, overwrite, inputs)  # it may have changed while we computed
         _publish(tmp, final, overwrite)
     except BaseException:
         if tmp.exists():

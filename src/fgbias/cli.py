@@ -9,6 +9,7 @@ leaves nothing behind.
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
@@ -61,10 +62,14 @@ def simulate_cmd(
     overwrite: Annotated[bool, typer.Option("--overwrite", help="replace an existing output folder")] = False,
 ) -> None:
     """Simulate the multi-frequency Q/U sky of one test case and write it to a folder."""
+    from fgbias.atomic import check_output
     from fgbias.config import get_case
-    from fgbias.sky.simulate import simulate, write_simulation
+    from fgbias.sky.simulate import check_run, simulate, write_simulation
 
+    # every input is checked before anything is computed or written
     case = get_case(test)
+    check_run(r, seed, realization)
+    check_output(out, overwrite, inputs=(Path(test),) if Path(test).suffix == ".toml" else ())
     sky = simulate(case, r=r, seed=seed, nside=nside, realization=realization)
     write_simulation(sky, out, overwrite=overwrite)
     typer.echo(f"wrote {out}: case {case.id}, r = {r:g}, seed {seed}, Nside {sky.nside}, "
@@ -117,20 +122,117 @@ def bench_cmd(
 _register_optional()
 
 
+#: Where a user reports a bug (named in the one line of an unexpected error).
+REPORT_TO = "the fgbias developers (the project's issue tracker)"
+#: Environment variable that, like ``--debug``, shows the traceback of an unexpected error.
+DEBUG_ENV = "FGBIAS_DEBUG"
+
+
+class Interrupted(BaseException):
+    """SIGINT or SIGTERM arrived: unwinds the stack (so every ``finally`` and temporary-folder
+    clean-up runs) and becomes exit status 128 + signal number in :func:`main`.
+
+    A BaseException, like KeyboardInterrupt, so that no ``except Exception`` swallows it, and
+    not a KeyboardInterrupt, so that the command-line library does not turn it into a return
+    code of its own.
+    """
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = int(signum)
+
+
+def _raise_interrupted(signum, _frame) -> None:
+    raise Interrupted(signum)
+
+
+def _install_signal_handlers() -> dict:
+    """SIGINT and SIGTERM raise :class:`Interrupted` (only possible in the main thread)."""
+    import signal
+    import threading
+
+    old = {}
+    if threading.current_thread() is not threading.main_thread():
+        return old
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            old[sig] = signal.signal(sig, _raise_interrupted)
+        except (ValueError, OSError):  # pragma: no cover - exotic embedding
+            pass
+    return old
+
+
+def _restore_signal_handlers(old: dict) -> None:
+    import signal
+
+    for sig, handler in old.items():
+        try:
+            signal.signal(sig, handler)
+        except (ValueError, OSError, TypeError):  # pragma: no cover
+            pass
+
+
+def _signal_name(signum: int) -> str:
+    import signal
+
+    try:
+        return signal.Signals(signum).name
+    except ValueError:  # pragma: no cover
+        return f"signal {signum}"
+
+
+def _report_internal_error(exc: BaseException, debug: bool) -> int:
+    """The last resort: one line naming the bug and where to report it (traceback on --debug)."""
+    import tempfile
+    import traceback
+
+    text = "".join(traceback.format_exception(exc))
+    where = ""
+    try:
+        fd, path = tempfile.mkstemp(prefix="fgbias-crash-", suffix=".txt")
+        with os.fdopen(fd, "w") as fh:
+            fh.write(f"command: {' '.join(map(str, sys.argv))}\n\n{text}")
+        where = f"; the traceback is in {path}"
+    except OSError:
+        pass
+    if debug:
+        sys.stderr.write(text)
+    first = (str(exc).strip().splitlines() or [""])[0]
+    typer.echo(f"fgbias: internal error: {type(exc).__name__}: {first} -- this is a bug in fgbias, please "
+               f"report it to {REPORT_TO}{where} (rerun with --debug or {DEBUG_ENV}=1 to print it)", err=True)
+    return 1
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point: run the app, turning user errors into one line and exit status 2."""
+    """Entry point: run the app and return its exit status.
+
+    * a user error (:class:`FgbiasError`, a bad option): one line and status 2;
+    * SIGINT / SIGTERM: one line and status 130 / 143 (128 + the signal), after the clean-up of
+      every temporary (no partial output is left);
+    * anything else is a bug: one line naming where to report it and the file holding the
+      traceback, status 1; ``--debug`` (anywhere on the command line) or ``FGBIAS_DEBUG=1``
+      also prints the traceback.
+    """
     from fgbias import io
     from fgbias.threads import configure_threads
 
-    io.COMMAND_LINE = ["fgbias", *(sys.argv[1:] if argv is None else argv)]
+    args = [str(a) for a in (sys.argv[1:] if argv is None else argv)]
+    debug = "--debug" in args or os.environ.get(DEBUG_ENV, "").strip() not in ("", "0")
+    args = [a for a in args if a != "--debug"]
+    io.COMMAND_LINE = ["fgbias", *args]
     configure_threads()
+    old_handlers = _install_signal_handlers()
     try:
-        app(args=argv, standalone_mode=False)
+        status = app(args=args, standalone_mode=False)
     except FgbiasError as exc:
         typer.echo(f"fgbias: error: {exc}", err=True)
         return exc.exit_code
-    except KeyboardInterrupt:
-        typer.echo("fgbias: interrupted", err=True)
+    except Interrupted as exc:
+        what = "interrupted" if exc.signum == 2 else "terminated"
+        typer.echo(f"fgbias: {what} by {_signal_name(exc.signum)}; nothing partial was kept", err=True)
+        return 128 + exc.signum
+    except KeyboardInterrupt:  # a SIGINT delivered before the handler was installed
+        typer.echo("fgbias: interrupted by SIGINT; nothing partial was kept", err=True)
         return 130
     except typer.Exit as exc:  # pragma: no cover - typer control flow
         return exc.exit_code
@@ -142,8 +244,12 @@ def main(argv: list[str] | None = None) -> int:
         if "click" in type(exc).__module__ and type(exc).__name__ == "Abort":
             typer.echo("fgbias: aborted", err=True)
             return 1
-        raise
-    return 0
+        return _report_internal_error(exc, debug)
+    finally:
+        _restore_signal_handlers(old_handlers)
+    # typer returns the status of a command that stopped early (typer.Exit, an interrupt it
+    # caught itself); dropping it would turn an interrupted run into a success.
+    return status if isinstance(status, int) else 0
 
 
 def _entry() -> None:  # pragma: no cover

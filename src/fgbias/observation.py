@@ -113,41 +113,109 @@ def noise_table(channels, sigma: np.ndarray) -> dict:
     return out
 
 
-def read_observation(path: str | Path, nside: int | None = None) -> Observation:
+def _noise_entries(noise_path: Path) -> dict[str, dict]:
+    """The per-channel entries of ``noise.json``, each checked for the keys it needs."""
+    try:
+        table = json.loads(noise_path.read_text())
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"cannot read {noise_path}: {exc}") from None
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"malformed {noise_path}: not JSON ({exc})") from None
+    if not isinstance(table, dict) or not isinstance(table.get("channels"), dict):
+        raise ConfigError(f"malformed {noise_path}: expected an object with a \"channels\" object "
+                          f"(channel name -> entry), got {type(table).__name__}"
+                          + ("" if not isinstance(table, dict) else " without one"))
+    chans = table["channels"]
+    if not chans:
+        raise ConfigError(f"malformed {noise_path}: \"channels\" is empty")
+    for name, entry in chans.items():
+        if not isinstance(entry, dict):
+            raise ConfigError(f"malformed {noise_path}: the entry of channel {name!r} is not an object")
+        need = ["freq_ghz"] + (["sigma_uK_CMB"] if entry.get("uniform", True) else ["sigma_map"])
+        for key in need:
+            if entry.get(key) is None:
+                raise ConfigError(f"malformed {noise_path}: channel {name!r} lacks {key!r}")
+        try:
+            float(entry["freq_ghz"])
+            if entry.get("uniform", True):
+                float(entry["sigma_uK_CMB"])
+        except (TypeError, ValueError):
+            raise ConfigError(f"malformed {noise_path}: channel {name!r} has a non-numeric freq_ghz or "
+                              f"sigma_uK_CMB") from None
+    return chans
+
+
+def read_observation(path: str | Path, nside: int | None = None, full_sky: bool = False) -> Observation:
     """Read an observation from a simulation folder (``maps/``, ``noise.json``, ``mask.fits``).
 
     Channels are taken from ``noise.json`` (which gives their frequencies and noise); the maps
-    are read in whatever unit their headers state and converted to uK_CMB.
+    are read in whatever unit their headers state and converted to uK_CMB.  The inputs must be
+    complete: every ``maps/*.fits`` needs its ``noise.json`` entry and the reverse, every map the
+    same Nside, and ``mask.fits`` must be there unless ``full_sky`` asks for a full-sky
+    analysis -- a missing piece is an error, never a silently smaller analysis.
+
+    Parameters
+    ----------
+    path : str or Path
+        The folder, or a data TOML (:func:`read_observation_config`).
+    nside : int, optional
+        Downgrade every map to this Nside.
+    full_sky : bool
+        Accept a folder without ``mask.fits`` (every pixel kept).
+
+    Raises
+    ------
+    ConfigError, MapError
+        A missing or malformed file, a channel map without noise or noise without a map, maps
+        of different Nside, or no mask (unless ``full_sky``).
     """
     root = Path(path)
     if root.suffix == ".toml":
-        return read_observation_config(root, nside=nside)
+        return read_observation_config(root, nside=nside, full_sky=full_sky)
+    if not root.is_dir():
+        raise ConfigError(f"not a simulation folder or data TOML: {root}")
     noise_path = root / "noise.json"
     if not noise_path.is_file():
         raise ConfigError(f"not a simulation folder (no noise.json): {root}")
-    try:
-        table = json.loads(noise_path.read_text())
-        chan_table = table["channels"]
-    except (json.JSONDecodeError, KeyError) as exc:
-        raise ConfigError(f"malformed {noise_path}: {exc}") from None
+    chan_table = _noise_entries(noise_path)
+    on_disk = {p.stem for p in (root / "maps").glob("*.fits")} if (root / "maps").is_dir() else set()
+    no_noise = sorted(on_disk - set(chan_table))
+    if no_noise:
+        raise ConfigError(f"channel map maps/{no_noise[0]}.fits of {root} has no entry in noise.json "
+                          f"(channels there: {', '.join(chan_table)}); add its noise or remove the map")
+    no_map = [n for n in chan_table if n not in on_disk]
+    if no_map:
+        raise ConfigError(f"noise.json of {root} lists channel {no_map[0]!r} but maps/{no_map[0]}.fits is missing")
+    if not (root / "mask.fits").is_file() and not full_sky:
+        raise ConfigError(f"{root} has no mask.fits: add the mask (1 = keep), or ask for a full-sky analysis "
+                          f"explicitly (--full-sky)")
     channels, maps, sigmas = [], [], []
     for name, entry in chan_table.items():
         freq = float(entry["freq_ghz"])
         mf = read_map(root / "maps" / f"{name}.fits", fields=(0, 1), to_unit=MAP_UNIT, freq_ghz=freq, nside=nside)
-        channels.append(Channel(name=name, freq_ghz=freq, depth_uk_arcmin=float(entry.get("depth_uK_CMB_arcmin", 0.0)),
-                                fwhm_arcmin=float(entry.get("fwhm_arcmin", 0.0))))
+        if maps and mf.maps.shape != maps[0].shape:
+            raise MapError(f"channel map maps/{name}.fits of {root} has Nside {mf.nside}, the first channel "
+                           f"{channels[0].name} has Nside {nside_of_length(maps[0].shape[-1])}; every channel must "
+                           f"have one Nside")
+        try:
+            channels.append(Channel(name=name, freq_ghz=freq,
+                                    depth_uk_arcmin=float(entry.get("depth_uK_CMB_arcmin") or 0.0),
+                                    fwhm_arcmin=float(entry.get("fwhm_arcmin") or 0.0)))
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"malformed {noise_path}: channel {name!r}: {exc}") from None
         maps.append(mf.maps)
         if entry.get("uniform", True):
             s = float(entry["sigma_uK_CMB"])
-            if not s > 0:
-                raise MapError(f"negative or zero noise level for channel {name}: {s}")
+            if not s > 0 or not np.isfinite(s):
+                raise MapError(f"negative, zero or non-finite noise level for channel {name}: {s}")
             # white noise averaged over k^2 sub-pixels when downgrading: sigma / k
             scale = mf.nside / mf.source_nside
             sigmas.append(np.full_like(mf.maps, s * scale))
         else:
-            sm = read_map(root / entry["sigma_map"], fields=(0, 1), to_unit=MAP_UNIT, freq_ghz=freq)
-            if nside is not None and sm.nside != mf.nside:
-                raise MapError(f"noise map of {name} has Nside {sm.nside}; downgrading noise maps is not supported")
+            sm = read_map(root / str(entry["sigma_map"]), fields=(0, 1), to_unit=MAP_UNIT, freq_ghz=freq)
+            if sm.maps.shape != mf.maps.shape:
+                raise MapError(f"noise map of {name} has Nside {sm.nside}, its map Nside {mf.nside}; downgrading "
+                               "noise maps is not supported")
             sigmas.append(sm.maps)
     mask = None
     if (root / "mask.fits").is_file():
@@ -161,14 +229,14 @@ def read_observation(path: str | Path, nside: int | None = None) -> Observation:
         maps=np.stack([maps[i] for i in order]),
         sigma=np.stack([sigmas[i] for i in order]),
         mask=mask,
-        meta={"source": str(root)},
+        meta={"source": str(root), "full_sky": mask is None},
     )
 
 
 _CHANNEL_KEYS = {"name", "freq_ghz", "map", "unit", "fields", "sigma_uk", "sigma_unit", "sigma_map", "depth_uk_arcmin"}
 
 
-def read_observation_config(path: str | Path, nside: int | None = None) -> Observation:
+def read_observation_config(path: str | Path, nside: int | None = None, full_sky: bool = False) -> Observation:
     """An observation of user maps described by a TOML file (real data, e.g. WMAP).
 
     Example::
@@ -184,7 +252,8 @@ def read_observation_config(path: str | Path, nside: int | None = None) -> Obser
         sigma_uk = 8.0                  # white-noise sigma per pixel AT THE TARGET Nside ...
         sigma_unit = "uK_CMB"           # ... in this unit (default uK_CMB); or depth_uk_arcmin
 
-    Paths are relative to the TOML file. The maps are converted to uK_CMB.
+    Paths are relative to the TOML file. The maps are converted to uK_CMB.  Without ``mask``
+    the file is refused unless ``full_sky`` asks for a full-sky analysis explicitly.
     """
     from fgbias.config import load_toml
     from fgbias.sky.mask import user_mask
@@ -236,6 +305,9 @@ def read_observation_config(path: str | Path, nside: int | None = None) -> Obser
     mask = None
     if data.get("mask"):
         mask = user_mask(str(base / data["mask"]), nside_of_length(maps[0].shape[-1]))
+    elif not full_sky:
+        raise ConfigError(f"{path} names no mask: add mask = \"FILE\" (1 = keep), or ask for a full-sky analysis "
+                          "explicitly (--full-sky)")
     order = np.argsort([c.freq_ghz for c in channels], kind="stable")
     return Observation(channels=tuple(channels[i] for i in order), maps=np.stack([maps[i] for i in order]),
                        sigma=np.stack([sigmas[i] for i in order]), mask=mask, meta={"source": str(path)})

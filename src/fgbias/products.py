@@ -135,8 +135,11 @@ def read_covariance(path: str | Path) -> CMBCovariance:
     try:
         with h5py.File(p, "r") as h5:
             kind = str(h5.attrs.get("kind", "diagonal"))
-            unit = str(h5.attrs.get("unit", ""))
-            if unit and unit != "uK_CMB^2":
+            unit = str(h5.attrs.get("unit", "")).strip()
+            # a covariance of unknown unit could be in K^2 or mK^2: a silent factor 1e12 in r
+            if not unit:
+                raise MapError(f"covariance {p} has no unit attribute; expected unit = 'uK_CMB^2'")
+            if unit != "uK_CMB^2":
                 raise MapError(f"covariance {p} has unit {unit!r}; expected uK_CMB^2")
             variance = np.asarray(h5["variance"])
             qu = np.asarray(h5["qu_covariance"]) if "qu_covariance" in h5 else None

@@ -31,7 +31,7 @@ from fgbias.atomic import (
 from fgbias.errors import FgbiasError
 from fgbias.study import tasks as tasks_mod
 from fgbias.study.cache import RESULT_FILE, ResultCache, read_summary
-from fgbias.study.executors import execute_task, run_tasks, topological_order
+from fgbias.study.executors import compute_in_cache, execute_task, run_tasks, topological_order
 from fgbias.study.tasks import Task
 
 from . import toy_tasks
@@ -174,8 +174,8 @@ def test_second_run_recomputes_nothing(tmp_path, toy_log):
     # the summary is also what the dependency reader sees
     e = labels(dag)["e"]
     assert read_summary(cache.path(e)) == first[e].summary
-    # put() of a cached task does not compute either
-    assert cache.put(dag[0]).cached and len(toy_log()) == n_exec
+    # compute_in_cache() of a cached task does not compute either
+    assert compute_in_cache(cache, dag[0]).cached and len(toy_log()) == n_exec
 
 
 def test_kill_midway_then_resume(tmp_path, toy_log, monkeypatch):
@@ -364,10 +364,11 @@ def test_atomic_directory_publish_and_overwrite(tmp_path):
         with atomic_directory(final, overwrite=True) as tmp:
             (tmp / "b.txt").write_text("two")
             raise RuntimeError
-    assert sorted(p.name for p in final.iterdir()) == ["a.txt"]  # the old one is untouched
+    # the old one is untouched; every published folder carries fgbias's marker
+    assert sorted(p.name for p in final.iterdir()) == [atomic.MARKER, "a.txt"]
     with atomic_directory(final, overwrite=True) as tmp:
         (tmp / "b.txt").write_text("two")
-    assert sorted(p.name for p in final.iterdir()) == ["b.txt"]
+    assert sorted(p.name for p in final.iterdir()) == [atomic.MARKER, "b.txt"]
     assert hidden_entries(final.parent) == []
 
 

@@ -69,7 +69,7 @@ def run_likelihood(
     overwrite: bool = False,
 ) -> dict:
     """The work behind ``fgbias likelihood``; returns the summary written to ``*_summary.json``."""
-    from fgbias.atomic import atomic_directory
+    from fgbias.atomic import atomic_directory, check_output
     from fgbias.io import provenance, write_json
     from fgbias.likelihood.pixlike import PixelLikelihood, default_r_grid
     from fgbias.likelihood.plot import plot_curve, plot_surface
@@ -84,6 +84,8 @@ def run_likelihood(
     if int(points) < 3:
         raise ConfigError(f"--points must be at least 3, got {points}")
     r_grid = None if r_max is None else default_r_grid(r_max, points)
+    # the output folder before any reading: --out SEPDIR --overwrite must not destroy the input
+    check_output(Path(out), overwrite, inputs=(Path(sepdir), mask))
 
     cmb, cov, mk, mpath = _read_inputs(Path(sepdir), mask)
     lik = PixelLikelihood(cmb, cov, mk, regularization=regularization)
@@ -117,7 +119,7 @@ def run_likelihood(
     summary["units"] = {"r": "dimensionless", "tau": "dimensionless", "maps": "uK_CMB", "covariance": "uK_CMB^2"}
     summary["provenance"] = provenance(stage="likelihood")
 
-    with atomic_directory(Path(out), overwrite=overwrite) as tmp:
+    with atomic_directory(Path(out), overwrite=overwrite, inputs=(Path(sepdir), mask)) as tmp:
         _write_csv(tmp / f"{tag}_grid.csv", header, cols, comment)
         write_json(tmp / f"{tag}_summary.json", summary)
         if param == "r,tau":

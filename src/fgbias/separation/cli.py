@@ -62,6 +62,36 @@ def resolve_model(source: Path, case: str | None, nside_beta: int | None, qu_com
     return model, origin
 
 
+#: A fit whose posterior mean chi^2 per datum exceeds this is not a fit (about 1 is expected):
+#: the data and the noise levels disagree by orders of magnitude, which is what maps in one unit
+#: with a header stating another give (uK labelled K_CMB: chi^2 ~ 1e13).
+CHI2_PER_DATUM_MAX = 100.0
+
+
+def check_fit(result, source: Path) -> float:
+    """The mean chi^2 per datum of a separation, or FgbiasError when it is absurd (> 100).
+
+    Parameters
+    ----------
+    result : SeparationResult
+    source : Path
+        The input, named in the message.
+    """
+    import numpy as np
+
+    from fgbias.errors import FgbiasError
+
+    per_datum = float(np.mean(result.chi2)) / max(int(result.n_data_per_unit), 1)
+    if not np.isfinite(per_datum) or per_datum > CHI2_PER_DATUM_MAX:
+        raise FgbiasError(
+            f"the separation of {source} does not fit its data: mean chi^2 per datum {per_datum:.3g} (expected "
+            f"about 1, refused above {CHI2_PER_DATUM_MAX:g}); the likely cause is units -- maps whose values "
+            f"are not in the unit their header states (BUNIT/TUNITn, e.g. uK labelled K_CMB), or noise levels "
+            f"in noise.json in another unit than uK_CMB; nothing was written"
+        )
+    return per_datum
+
+
 def separate_cmd(
     source: Annotated[Path, typer.Argument(help="simulation folder (fgbias simulate) or data TOML", show_default=False)],
     out: Annotated[Path, typer.Option("--out", help="output folder (must not exist)", show_default=False)],
@@ -74,21 +104,26 @@ def separate_cmd(
     nside_beta: Annotated[Optional[int], typer.Option("--nside-beta", help="Nside of the spectral-parameter patches")] = None,
     qu_common: Annotated[Optional[bool], typer.Option("--qu-common/--no-qu-common", help="one set of indices for Q and U")] = None,
     progress: Annotated[bool, typer.Option("--progress", help="show a progress bar (gibbs)")] = False,
+    full_sky: Annotated[bool, typer.Option("--full-sky", help="analyse every pixel: accept data without a mask")] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="replace an existing output folder that fgbias wrote")] = False,
 ) -> None:
     """Bayesian parametric component separation: CMB mean map and covariance, spectral indices."""
-    from fgbias.atomic import atomic_directory
+    from fgbias.atomic import atomic_directory, check_output
     from fgbias.io import provenance
     from fgbias.observation import read_observation
     from fgbias.separation.pipeline import separate
     from fgbias.separation.result import write_separation
 
+    # the output folder first: a bad --out must not cost a separation
+    check_output(out, overwrite, inputs=(source,))
     model, origin = resolve_model(source, case, nside_beta, qu_common)
-    obs = read_observation(source)
+    obs = read_observation(source, full_sky=full_sky)
     result = separate(obs, model, sampler=sampler, n_samples=samples, seed=seed, n_chains=chains,
                       burn_in=burn_in, progress=progress)
+    check_fit(result, source)
     extra = {"source": str(source), "model_from": origin, "resolved_model": model.model_dump(mode="json"),
-             "provenance": provenance()}
-    with atomic_directory(out, overwrite=False) as tmp:
+             "full_sky": obs.mask is None, "provenance": provenance()}
+    with atomic_directory(out, overwrite=overwrite, inputs=(source,)) as tmp:
         write_separation(result, tmp, extra_json=extra)
     t = result.timings
     typer.echo(f"wrote {out}: {result.sampler} sampler, {result.geometry.n_units} units "

@@ -12,7 +12,7 @@ never by the case, so every case of a given seed sees the same CMB and noise
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +49,8 @@ class SimulatedSky:
         Each foreground at each channel, in uK_CMB.
     noise : ndarray (n_chan, 2, npix)
         The noise realization in uK_CMB.
+    parameters : dict
+        The true spectral parameters (:func:`spectral_truth`): name -> (map, unit, description).
     """
 
     case: CaseConfig
@@ -59,6 +61,7 @@ class SimulatedSky:
     cmb: np.ndarray
     components: dict[str, np.ndarray]
     noise: np.ndarray
+    parameters: dict = field(default_factory=dict)
 
     @property
     def nside(self) -> int:
@@ -81,6 +84,15 @@ def resolve_case(case: CaseConfig, nside: int | None = None) -> CaseConfig:
     return case if nside is None else with_overrides(case, nside=nside)
 
 
+def check_run(r: float, seed: int, realization: int) -> None:
+    """ConfigError unless r >= 0 (finite), seed >= 0 and realization >= 0 (integers)."""
+    if not (isinstance(r, (int, float)) and np.isfinite(r) and r >= 0):
+        raise ConfigError(f"--r must be a non-negative number, got {r}")
+    for name, value in (("seed", seed), ("realization", realization)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+            raise ConfigError(f"--{name} must be a non-negative integer, got {value}")
+
+
 def simulate(case: CaseConfig, r: float, seed: int, nside: int | None = None, realization: int = 0) -> SimulatedSky:
     """Simulate the sky of ``case`` for tensor-to-scalar ratio ``r``.
 
@@ -97,10 +109,7 @@ def simulate(case: CaseConfig, r: float, seed: int, nside: int | None = None, re
     realization : int
         Index of the realization within an ensemble.
     """
-    if not (r >= 0 and np.isfinite(r)):
-        raise ConfigError(f"r must be a non-negative number, got {r}")
-    if seed < 0:
-        raise ConfigError(f"seed must be non-negative, got {seed}")
+    check_run(r, seed, realization)
     case = resolve_case(case, nside)
     sim = case.simulation
     nside = sim.nside
@@ -133,15 +142,53 @@ def simulate(case: CaseConfig, r: float, seed: int, nside: int | None = None, re
     obs = Observation(channels=instrument.channels, maps=maps, sigma=sigma, mask=make_mask(sim.mask, nside),
                       meta={"case": case.id, "r": r, "seed": seed, "realization": realization})
     return SimulatedSky(case=case, r=float(r), seed=int(seed), realization=int(realization), observation=obs,
-                        cmb=cmb, components=components, noise=noise)
+                        cmb=cmb, components=components, noise=noise, parameters=spectral_truth(models, npix))
+
+
+def spectral_truth(models: list, npix: int) -> dict[str, tuple[np.ndarray, str, str]]:
+    """The true spectral parameters of the foreground ``models``, as maps of ``npix`` pixels.
+
+    Returns
+    -------
+    dict
+        file stem (``beta_synchrotron``, ``curvature_synchrotron``, ``beta_dust``,
+        ``temperature_dust``, ``beta_freefree``, ``nu_peak_spinning_dust``) -> (map of shape
+        (npix,), unit, description).  Uniform parameters are written as constant maps so that
+        every truth map is read the same way as the separation's index maps.  A two-component
+        dust has no single index and gets no ``beta_dust``.
+    """
+    from fgbias.sky.foregrounds import PolarizedFraction, Synchrotron, ThermalDust
+
+    def full(value) -> np.ndarray:
+        return np.broadcast_to(np.asarray(value, dtype=float), (npix,)).copy()
+
+    out: dict[str, tuple[np.ndarray, str, str]] = {}
+    for m in models:
+        if isinstance(m, Synchrotron):
+            out["beta_synchrotron"] = (full(m.beta), DIMENSIONLESS, f"true synchrotron index (pivot {m.nu0_ghz:g} GHz)")
+            if m.curvature != 0.0:
+                out["curvature_synchrotron"] = (full(m.curvature), DIMENSIONLESS, "true synchrotron curvature C")
+        elif isinstance(m, ThermalDust):
+            if m.model in ("power_law", "mbb"):
+                out["beta_dust"] = (full(m.beta), DIMENSIONLESS, f"true dust index ({m.model}, pivot {m.nu0_ghz:g} GHz)")
+            if m.model == "mbb":
+                out["temperature_dust"] = (full(m.temperature_k), "K", "true dust temperature")
+        elif isinstance(m, PolarizedFraction) and m.sed_kind == "free_free":
+            out["beta_freefree"] = (full(m.beta), DIMENSIONLESS, "true free-free index")
+        elif isinstance(m, PolarizedFraction):
+            out["nu_peak_spinning_dust"] = (full(m.nu_peak_ghz), "GHz", "true spinning-dust peak frequency")
+    return out
 
 
 def write_simulation(sky: SimulatedSky, out: str | Path, overwrite: bool = False) -> Path:
     """Write a simulation folder atomically (see :mod:`fgbias.observation` for the layout).
 
     Layout: ``maps/<channel>.fits``, ``truth/<channel>/<component>.fits`` and ``total.fits``
-    (noiseless sky), ``truth/cmb.fits``, ``mask.fits``, ``noise.json``,
-    ``config.resolved.toml`` and ``provenance.json``. Maps in uK_CMB.
+    (noiseless sky), ``truth/cmb.fits``, the true spectral parameters
+    ``truth/beta_synchrotron.fits``, ``truth/beta_dust.fits`` (and curvature, temperature,
+    free-free index, spinning-dust peak where the case has them; :func:`spectral_truth`, unit in
+    ``BUNIT``), ``mask.fits``, ``noise.json``, ``config.resolved.toml`` and ``provenance.json``.
+    Maps in uK_CMB.
     """
     out = Path(out)
     obs = sky.observation
@@ -161,6 +208,8 @@ def write_simulation(sky: SimulatedSky, out: str | Path, overwrite: bool = False
             write_map(cdir / "total.fits", total[i], MAP_UNIT, freq_ghz=ch.freq_ghz,
                       extra={"CONTENT": "noiseless sky"})
         write_map(truth / "cmb.fits", sky.cmb, MAP_UNIT, extra={"CONTENT": "cmb"})
+        for stem, (values, unit, content) in sky.parameters.items():
+            write_map(truth / f"{stem}.fits", values[None], unit, (stem.upper()[:60],), extra={"CONTENT": content})
         write_map(tmp / "mask.fits", obs.mask.astype(float)[None], DIMENSIONLESS, names=("MASK",),
                   extra={"CONTENT": "mask, 1 = keep", "FSKY": float(obs.mask.mean())})
         write_json(tmp / "noise.json", noise_table(obs.channels, obs.sigma))

@@ -195,25 +195,6 @@ class ResultCache:
     def __contains__(self, task: Task) -> bool:
         return self.get(task) is not None
 
-    def put(self, task: Task, *, blas_threads: int | None = 1) -> Result:
-        """Compute ``task`` in this process and store it (its dependencies must be cached).
-
-        Returns the cached result without computing if it is already there.
-        """
-        if (hit := self.get(task)) is not None:
-            return hit
-        inputs: dict[str, str] = {}
-        for dep in task.deps:
-            if self.load(dep) is None:
-                raise FgbiasError(f"task {task.name!r}: dependency {dep} is not in the cache {self.root}")
-            inputs[dep] = str(self.path(dep))
-        from fgbias.study.executors import execute_task  # executors imports this module
-
-        key, summary, timings = execute_task(
-            task.func, task.params, inputs, str(self.root), task.key, task.name, blas_threads=blas_threads
-        )
-        return Result(key=key, path=self.path(key), summary=summary, timings=timings)
-
     def sweep(self) -> list[Path]:
         """Remove temporaries left in the cache by killed workers (:func:`fgbias.atomic.sweep_stale`)."""
         swept = sweep_stale(self.root)

@@ -61,7 +61,8 @@ from fgbias.errors import FgbiasError
 from fgbias.study.cache import Result, ResultCache, validate_entry, write_record
 from fgbias.study.tasks import Task, import_function
 
-__all__ = ["EXECUTORS", "default_workers", "execute_task", "run_tasks", "stage_timings", "topological_order"]
+__all__ = ["EXECUTORS", "compute_in_cache", "default_workers", "end_with_parent", "execute_task", "resolve_executor",
+           "run_tasks", "stage_timings", "topological_order"]
 
 logger = logging.getLogger("fgbias.study")
 
@@ -101,6 +102,7 @@ def execute_task(
     name: str,
     *,
     blas_threads: int | None = 1,
+    parent_pid: int | None = None,
 ) -> tuple[str, dict, dict]:
     """Worker-side entry point: compute one task into ``cache_root/key``.
 
@@ -121,11 +123,16 @@ def execute_task(
         Cache folder, task key and task label.
     blas_threads : int or None
         BLAS threads while the task runs (None: leave the library default).
+    parent_pid : int, optional
+        The driver's pid, given when this worker is the driver's child (local pool, Dask
+        LocalCluster): the worker then ends when the driver dies (:func:`end_with_parent`).
 
     Returns
     -------
     (key, summary, timings)
     """
+    if parent_pid is not None:
+        end_with_parent(parent_pid)
     fn = import_function(func)
     final = Path(cache_root) / key
     inputs = {dep: Path(p) for dep, p in input_paths.items()}
@@ -171,6 +178,25 @@ def execute_task(
                 return key, record["summary"], record.get("timings", {})
             discard(final)  # a broken entry in the way: drop it and compute again
     raise FgbiasError(f"task {name!r}: cannot publish its result at {final}")
+
+
+def compute_in_cache(cache: ResultCache, task: Task, *, blas_threads: int | None = 1) -> Result:
+    """Compute ``task`` in this process and store it in ``cache`` (its dependencies must be there).
+
+    Returns the cached result, without computing, if it is already there.  (Here rather than a
+    method of the cache, which is the lower layer and must not import its executors.)
+    """
+    if (hit := cache.get(task)) is not None:
+        return hit
+    inputs: dict[str, str] = {}
+    for dep in task.deps:
+        if cache.load(dep) is None:
+            raise FgbiasError(f"task {task.name!r}: dependency {dep} is not in the cache {cache.root}")
+        inputs[dep] = str(cache.path(dep))
+    key, summary, timings = execute_task(
+        task.func, task.params, inputs, str(cache.root), task.key, task.name, blas_threads=blas_threads
+    )
+    return Result(key=key, path=cache.path(key), summary=summary, timings=timings)
 
 
 def topological_order(tasks: Sequence[Task]) -> list[Task]:
@@ -224,11 +250,84 @@ class _SerialExecutor(cf.Executor):
         return fut
 
 
-def _init_local_worker(blas_threads: int | None) -> None:
+#: Seconds between two checks of the parent-watch thread of a worker.
+PARENT_WATCH_S = 0.5
+_watched_parent: int | None = None
+
+
+def _parent_gone(parent_pid: int) -> bool:
+    # reparented (to init or a subreaper) means the parent has exited, whatever it was
+    return os.getppid() != parent_pid
+
+
+def _watch_parent(parent_pid: int) -> None:
+    while True:
+        time.sleep(PARENT_WATCH_S)
+        if _parent_gone(parent_pid):
+            os._exit(1)  # no clean-up to do: the atomic writes leave only temporaries, swept later
+
+
+def end_with_parent(parent_pid: int) -> None:
+    """Make this worker process end when its parent process ``parent_pid`` dies.
+
+    A driver killed by SIGKILL (or by the out-of-memory killer) cannot stop its workers, which
+    would otherwise go on computing as orphans.  On Linux the kernel sends this process SIGKILL
+    when its parent dies (``prctl(PR_SET_PDEATHSIG)``); everywhere a daemon thread also checks
+    every :data:`PARENT_WATCH_S` seconds that the parent is still ``parent_pid`` and exits if
+    not.  Idempotent; a no-op when ``parent_pid`` is this process (the serial executor).
+    """
+    global _watched_parent
+    if parent_pid == os.getpid() or _watched_parent == parent_pid:
+        return
+    _watched_parent = parent_pid
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+            import signal
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            pr_set_pdeathsig = 1
+            libc.prctl(pr_set_pdeathsig, int(signal.SIGKILL), 0, 0, 0)
+        except (OSError, AttributeError):  # pragma: no cover - no libc prctl: the thread below
+            pass
+    if _parent_gone(parent_pid):  # died before the prctl took effect
+        os._exit(1)
+    import threading
+
+    threading.Thread(target=_watch_parent, args=(parent_pid,), name="fgbias-parent-watch", daemon=True).start()
+
+
+def _init_local_worker(blas_threads: int | None, parent_pid: int | None = None) -> None:
     # Before the worker loads numpy/scipy, so that even a BLAS loaded later in a task honours it.
     if blas_threads is not None:
         for var in _BLAS_ENV:
             os.environ[var] = str(blas_threads)
+    import signal
+
+    # Ctrl-C reaches the whole process group: the driver alone handles it (and ends the workers),
+    # so that the user sees one line instead of one traceback per worker.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if parent_pid is not None:
+        end_with_parent(parent_pid)
+
+
+def _terminate_pool(pool: cf.ProcessPoolExecutor, grace_s: float = 3.0) -> None:
+    """End the worker processes of ``pool`` now (SIGTERM, then SIGKILL after ``grace_s``).
+
+    ``shutdown(wait=False)`` alone lets every running task go on to its end, so an interrupted
+    run would keep computing (and the interpreter would wait for it at exit).
+    """
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    for proc in procs:
+        with contextlib.suppress(OSError, AttributeError, ValueError):
+            proc.terminate()
+    deadline = time.monotonic() + grace_s
+    for proc in procs:
+        with contextlib.suppress(OSError, AttributeError, ValueError, AssertionError):
+            proc.join(max(0.0, deadline - time.monotonic()))
+            if proc.is_alive():
+                proc.kill()
+                proc.join(1.0)
 
 
 @contextlib.contextmanager
@@ -249,22 +348,28 @@ def _quiet_logger(name: str, level: int = logging.WARNING) -> Iterator[None]:
 def _open_executor(
     kind: str, workers: int, scheduler: str | None, blas_threads: int | None, connect_timeout: float
 ) -> Iterator[tuple[cf.Executor, int, str]]:
-    """Yield (executor, how many tasks to keep submitted, description)."""
+    """Yield (executor, how many tasks to keep submitted, description, parent pid for the workers).
+
+    The last item is this process's pid where the workers are its children (they are told to
+    end with it), None where they are not (serial, a remote scheduler, MPI).
+    """
     if kind == "serial":
-        yield _SerialExecutor(), 1, "serial"
+        yield _SerialExecutor(), 1, "serial", None
     elif kind == "local":
         pool = cf.ProcessPoolExecutor(
             max_workers=workers,
             mp_context=multiprocessing.get_context("spawn"),
             initializer=_init_local_worker,
-            initargs=(blas_threads,),
+            initargs=(blas_threads, os.getpid()),
         )
         ok = False
         try:
             # Two per worker so that no worker idles while the driver hands out the next task.
-            yield pool, 2 * workers, f"local process pool, {workers} workers"
+            yield pool, 2 * workers, f"local process pool, {workers} workers", os.getpid()
             ok = True
         finally:
+            if not ok:  # interrupted (or a bug in the driver): stop the workers, do not wait for them
+                _terminate_pool(pool)
             pool.shutdown(wait=ok, cancel_futures=True)
     elif kind == "dask":
         try:
@@ -280,6 +385,7 @@ def _open_executor(
                     reason = (str(err).strip().splitlines() or [type(err).__name__])[0]
                     raise FgbiasError(f"cannot reach Dask scheduler at {scheduler}: {reason}") from None
                 where = f"Dask scheduler {scheduler}"
+                parent = None
             else:
                 cluster = stack.enter_context(
                     distributed.LocalCluster(
@@ -294,10 +400,11 @@ def _open_executor(
                 )
                 client = distributed.Client(cluster, set_as_default=False)
                 where = f"Dask LocalCluster, {workers} workers"
+                parent = os.getpid()  # the LocalCluster's worker processes are our children
             stack.callback(client.close)
             ex = client.get_executor(pure=False)
             # Dask queues and balances tasks itself: hand it every ready task.
-            yield ex, sys.maxsize, where
+            yield ex, sys.maxsize, where, parent
             ex.shutdown(wait=True)
     elif kind == "mpi":
         try:
@@ -310,7 +417,7 @@ def _open_executor(
         pool = MPIPoolExecutor(max_workers=workers)
         ok = False
         try:
-            yield pool, sys.maxsize, "MPI pool"
+            yield pool, sys.maxsize, "MPI pool", None
             ok = True
         finally:
             pool.shutdown(wait=ok, cancel_futures=True)
@@ -318,7 +425,9 @@ def _open_executor(
         raise AssertionError(kind)
 
 
-def _resolve_executor(executor: str, workers: int | None, scheduler: str | None) -> tuple[str, int | None]:
+def resolve_executor(executor: str, workers: int | None, scheduler: str | None) -> tuple[str, int | None]:
+    """The executor kind and worker count to use, or FgbiasError for bad settings (checked
+    before anything is computed or written)."""
     if executor not in EXECUTORS:
         raise FgbiasError(f"unknown executor {executor!r} (choose one of {', '.join(EXECUTORS)})")
     if workers is not None and (not isinstance(workers, int) or workers < 1):
@@ -403,7 +512,7 @@ def run_tasks(
     """
     t_start = time.perf_counter()
     order = topological_order(tasks)
-    kind, nworkers = _resolve_executor(executor, workers, scheduler)
+    kind, nworkers = resolve_executor(executor, workers, scheduler)
     cache.sweep()
 
     results: dict[str, Result] = {}
@@ -468,7 +577,7 @@ def _compute(
     redirect = logging_redirect_tqdm(loggers=printing) if progress else contextlib.nullcontext()
     failure: tuple[Task, BaseException] | None = None
     opened = _open_executor(kind, workers or 0, scheduler, blas_threads, connect_timeout)
-    with bar, redirect, opened as (ex, capacity, where):
+    with bar, redirect, opened as (ex, capacity, where, parent_pid):
         logger.info("computing %d tasks on %s", len(todo), where)
         running: dict[cf.Future, Task] = {}
         while True:
@@ -476,7 +585,8 @@ def _compute(
                 t = todo[heapq.heappop(ready)]
                 inputs = {d: str(results[d].path) for d in t.deps}
                 fut = ex.submit(
-                    execute_task, t.func, t.params, inputs, str(cache.root), t.key, t.name, blas_threads=blas_threads
+                    execute_task, t.func, t.params, inputs, str(cache.root), t.key, t.name, blas_threads=blas_threads,
+                    parent_pid=parent_pid,
                 )
                 running[fut] = t
             if not running:

@@ -2,9 +2,10 @@
 
 * ``r_wrong_model.png`` (Fig. 1), ``r_extra_components.png`` (Fig. 2), ``r_priors.png``
   (Fig. 4), ``r_mitigation.png`` (Fig. 5): posteriors of r of mismatch cases against their
-  baseline, for input r = 0 and r = 0.1 (realization 0);
-* ``beta_s_maps.png`` (Fig. 6): posterior mean and standard deviation of the Q synchrotron
-  index for F, F2 and F3;
+  baseline, for input r = 0 and r = 0.1 (realization 0), with our and the paper's mean +- sigma
+  (or 95% upper limit) as markers above the curves; a panel is drawn only for cases that ran;
+* ``beta_s_maps.png`` (Fig. 6): the true synchrotron index beside its posterior mean and
+  standard deviation for F, F2 and F3;
 * ``frequency_rms.png`` (Fig. 3) and ``frequency_rms_ff_sd.png`` (Fig. 7): rms over the
   unmasked sky of each foreground component against frequency, in uK_RJ, with the rms of the
   CMB E-mode (tau = 0.1) and B-mode (r = 0.1) signals.
@@ -31,11 +32,31 @@ GROUPS = {
 }
 
 
+#: The sub-panels of a group figure: (title, cases) per row.  A row is drawn only when at least
+#: one of its mismatch cases was run (a subset run draws no empty or baseline-only panel).
+PANELS = {
+    "r_priors.png": [("synchrotron prior", ["2", "F", "G"]), ("dust prior", ["1", "H", "I"])],
+}
+BASELINES = ("1", "2")
+
+
 def _cell_index(cells):
     return {(c.case, c.r, c.realization): c for c in cells}
 
 
+def _paper_r(case_id: str, r_in: float) -> tuple[float | None, float | None, float | None]:
+    """The paper's (mean, sigma, 95% upper limit) of r for a case at input r (Table 2)."""
+    from fgbias.config import get_case
+
+    p = get_case(case_id).paper
+    if r_in == 0.0:
+        return p.r0_mean, p.r0_sigma, p.r0_upper95
+    return p.r01_mean, p.r01_sigma, None
+
+
 def _plot_curves(ax, idx, results, cases, r_in, title):
+    """Posteriors of r (ours, curves) with ours and the paper's mean +- sigma (or 95% limit) above them."""
+    n = 0
     for cid in cases:
         cell = idx.get((cid, r_in, 0))
         if cell is None:
@@ -43,45 +64,70 @@ def _plot_curves(ax, idx, results, cases, r_in, title):
         curve = read_curve(Path(results[cell.like_r.key].path) / "likelihood" / "r_grid.csv")
         keep = curve["r"] >= 0
         x, p = curve["r"][keep], curve["posterior"][keep]
-        style = "-" if cid in ("1", "2") else "--"
-        ax.plot(x, p / p.max(), style, label=f"test {cid}")
+        style = "-" if cid in BASELINES else "--"
+        (line,) = ax.plot(x, p / p.max(), style, label=f"test {cid}")
+        color = line.get_color()
+        y = 1.10 + 0.12 * n
+        ours = results[cell.like_r.key].summary
+        ax.errorbar([ours["mean"]], [y], xerr=[[ours["sigma"]]], fmt="o", color=color, ms=4, capsize=2, lw=1)
+        pm, ps, pu = _paper_r(cid, r_in)
+        if pm is not None and ps is not None:
+            ax.errorbar([pm], [y + 0.05], xerr=[[ps]], fmt="D", mfc="white", color=color, ms=4, capsize=2, lw=1)
+        elif pu is not None:
+            ax.annotate("", xy=(0.0, y + 0.05), xytext=(pu, y + 0.05),
+                        arrowprops=dict(arrowstyle="->", color=color, lw=1, ls="--"))
+            ax.plot([pu], [y + 0.05], "|", color=color, ms=8)
+        n += 1
     ax.axvline(r_in, color="k", lw=0.8, alpha=0.5)
     ax.set_xlabel("r")
     ax.set_ylabel("posterior / max")
     ax.set_xlim(0, 0.4)
+    ax.set_ylim(0, 1.12 + 0.12 * max(n, 1))
+    ax.set_yticks([0, 0.25, 0.5, 0.75, 1.0])
     ax.set_title(title, fontsize=9)
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend(fontsize=8)
+    from matplotlib.lines import Line2D
+
+    handles, labels = ax.get_legend_handles_labels()
+    handles += [Line2D([], [], marker="o", color="0.3", ls="", ms=4),
+                Line2D([], [], marker="D", mfc="white", color="0.3", ls="", ms=4),
+                Line2D([], [], color="0.3", ls="--", marker="|", ms=8),
+                Line2D([], [], color="k", lw=0.8, alpha=0.5)]
+    labels += ["ours: mean ± σ", "paper: mean ± σ", "paper: 95% upper limit", f"input r = {r_in:g}"]
+    ax.legend(handles, labels, fontsize=7, loc="center right")
 
 
 def _r_figures(fig_dir, cells, results, cfg) -> list[str]:
     idx = _cell_index(cells)
     made = []
-    for fname, (title, cases) in GROUPS.items():
-        cases = [c for c in cases if c in cfg.cases]
-        if not cases:
+    for fname, (title, group) in GROUPS.items():
+        rows = PANELS.get(fname, [(title, group)])
+        # a row is drawn when a mismatch case of it ran; its baselines come along if they ran
+        rows = [(t, [c for c in cs if c in cfg.cases]) for t, cs in rows]
+        rows = [(t, cs) for t, cs in rows if any(c not in BASELINES for c in cs)]
+        if not rows:
             continue
-        if fname == "r_priors.png":
-            fig, axes = plt.subplots(2, 2, figsize=(10, 7))
-            for j, r_in in enumerate(cfg.r_inputs[:2]):
-                _plot_curves(axes[0, j], idx, results, [c for c in ["2", "F", "G"] if c in cases], r_in,
-                             f"synchrotron prior, input r = {r_in:g}")
-                _plot_curves(axes[1, j], idx, results, [c for c in ["1", "H", "I"] if c in cases], r_in,
-                             f"dust prior, input r = {r_in:g}")
-        else:
-            fig, axes = plt.subplots(1, len(cfg.r_inputs), figsize=(10, 3.8), squeeze=False)
+        ncol = len(cfg.r_inputs)
+        fig, axes = plt.subplots(len(rows), ncol, figsize=(5.2 * ncol, 4.2 * len(rows)), squeeze=False)
+        for i, (row_title, cases) in enumerate(rows):
             for j, r_in in enumerate(cfg.r_inputs):
-                _plot_curves(axes[0, j], idx, results, cases, r_in, f"{title}, input r = {r_in:g}")
+                _plot_curves(axes[i, j], idx, results, cases, r_in, f"{row_title}, input r = {r_in:g}")
+        fig.suptitle(f"{title}: posterior of r, Nside {cfg.nside}, realization 0", fontsize=10)
         fig.tight_layout()
         _save(fig, fig_dir / fname)
         made.append(fname)
     return made
 
 
-def _beta_maps(fig_dir, cells, results, cfg) -> list[str]:
-    import healpy as hp
-
+def _read_param(path: Path):
     from fgbias.io import read_map
+
+    mf = read_map(path, fields=(0,), unit=None)
+    return mf.maps[0], mf.unit
+
+
+def _beta_maps(fig_dir, cells, results, cfg) -> list[str]:
+    """Fig. 6: for each of F, F2, F3 run, the true synchrotron index, its posterior mean and std."""
+    import healpy as hp
 
     idx = _cell_index(cells)
     cases = [c for c in ("F", "F2", "F3") if c in cfg.cases]
@@ -89,20 +135,35 @@ def _beta_maps(fig_dir, cells, results, cfg) -> list[str]:
     found = []
     for cid in cases:
         cell = idx.get((cid, r_in, 0))
+        if cell is None:
+            continue
         sep = Path(results[cell.separate.key].path) / "separation"
         mean = sorted(sep.glob("beta_synchrotron*mean*.fits"))
         std = sorted(sep.glob("beta_synchrotron*std*.fits"))
+        truth = Path(results[cell.simulate.key].path) / "sim" / "truth" / "beta_synchrotron.fits"
         if mean and std:
-            found.append((cid, read_map(mean[0], fields=(0,), unit="dimensionless").maps[0],
-                          read_map(std[0], fields=(0,), unit="dimensionless").maps[0]))
+            stokes = "Q" if "_Q_" in mean[0].name or mean[0].name.endswith("Q_mean.fits") else "Q, U"
+            t = _read_param(truth)[0] if truth.is_file() else None
+            found.append((cid, stokes, t, _read_param(mean[0])[0], _read_param(std[0])[0]))
     if not found:
         return []
-    fig = plt.figure(figsize=(5 * len(found), 6.5))
-    for j, (cid, m, s) in enumerate(found):
-        hp.mollview(m, fig=fig.number, sub=(2, len(found), j + 1), title=f"test {cid}: mean beta_s (Q)",
-                    min=-3.5, max=-2.0, cbar=True)
-        hp.mollview(s, fig=fig.number, sub=(2, len(found), len(found) + j + 1), title=f"test {cid}: std beta_s (Q)",
-                    min=0.0, max=0.5, cbar=True)
+    lo, hi = -3.5, -2.0  # the paper's Fig. 6 range of beta_s
+    fig = plt.figure(figsize=(13, 3.3 * len(found)))
+    for i, (cid, stokes, t, m, sd) in enumerate(found):
+        panels = [(t, "true $\\beta_s$", lo, hi, "viridis"), (m, f"posterior mean $\\beta_s$ ({stokes})", lo, hi, "viridis"),
+                  (sd, f"posterior std $\\beta_s$ ({stokes})", 0.0, 0.5, "magma")]
+        for j, (mp, label, vmin, vmax, cmap) in enumerate(panels):
+            sub = (len(found), 3, 3 * i + j + 1)
+            if mp is None:  # a simulation written before truth maps existed
+                ax = fig.add_subplot(*sub)
+                ax.axis("off")
+                ax.text(0.5, 0.5, f"test {cid}: no truth map in the simulation", ha="center", va="center")
+                continue
+            hp.mollview(mp, fig=fig.number, sub=sub, title=f"test {cid}: {label}", min=vmin, max=vmax, cmap=cmap,
+                        unit="dimensionless", cbar=True, notext=True,
+                        fontsize={"title": 9, "cbar_label": 8, "cbar_tick_label": 8})
+    fig.suptitle(f"Synchrotron spectral index (paper Fig. 6), input r = {r_in:g}, Nside {cfg.nside}; "
+                 "colour range of the paper", fontsize=10)
     _save(fig, fig_dir / "beta_s_maps.png")
     return ["beta_s_maps.png"]
 
@@ -124,14 +185,21 @@ def cmb_rms_rj(nu_ghz, nside, r=0.1, tau=0.1):
 
 
 def _finish_rms(fig, ax, nu, e, b, nside, ylim, title, path) -> None:
-    """Add the CMB E and B rms curves and the common axes of the frequency figures, and save."""
-    ax.loglog(nu, e, "b-", label="CMB E, tau = 0.1")
+    """Add the CMB E and B rms curves, the channels and the common axes of the frequency figures, and save."""
+    from fgbias.config import get_case
+    from fgbias.instrument import combine
+
+    ax.loglog(nu, e, "b-", label=r"CMB E, $\tau$ = 0.1")
     ax.loglog(nu, b, "b--", label="CMB B, r = 0.1")
+    for k, ch in enumerate(combine(get_case("1").simulation.instrument).channels):
+        ax.axvline(ch.freq_ghz, color="0.6", lw=0.6, ls=":", label="channels of the simulation" if k == 0 else None)
     ax.set_xlabel("frequency [GHz]")
-    ax.set_ylabel(f"rms over the unmasked sky [uK_RJ], Nside {nside}")
+    ax.set_ylabel(r"rms of Q, U over the unmasked sky [$\mu$K$_{\rm RJ}$]")
     ax.set_ylim(*ylim)
-    ax.legend(fontsize=7)
-    ax.set_title(title, fontsize=9)
+    ax.set_xlim(nu[0], nu[-1])
+    # outside the axes: inside, the legend hides the curves where they cross
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    ax.set_title(f"{title}, Nside {nside}", fontsize=9)
     fig.tight_layout()
     _save(fig, path)
 
@@ -166,22 +234,22 @@ def _frequency_figures(fig_dir, cfg) -> list[str]:
 
     base = comps("1")
     e, b = cmb_rms_rj(nu, nside)
-    fig, ax = plt.subplots(figsize=(7, 5))
-    ax.loglog(nu, rms(base["synchrotron"]), "r-", label="synchrotron, beta_s = -3 (test 1)")
-    ax.loglog(nu, rms(base["dust"]), "m-", label="dust, beta_d = 1.5 (test 1)")
+    fig, ax = plt.subplots(figsize=(10, 5))
+    ax.loglog(nu, rms(base["synchrotron"]), "r-", label=r"synchrotron, $\beta_s$ = -3 (test 1)")
+    ax.loglog(nu, rms(base["dust"]), "m-", label=r"dust, $\beta_d$ = 1.5 (test 1)")
     ax.loglog(nu, rms(comps("C")["synchrotron"]), "r--", label="synchrotron with curvature C = -0.3 (test C)")
     ax.loglog(nu, rms(comps("A")["dust"]), "m--", label="two-component dust (tests A, B)")
     # the priors' effect in low signal-to-noise pixels: the index set to the prior mean, pivots 30 / 353 GHz
     s30 = base["synchrotron"].get_emission(30.0)
     d353 = base["dust"].get_emission(353.0)
     ax.loglog(nu, [np.sqrt(np.mean((s30 * (v / 30.0) ** -2.5)[:, mask] ** 2)) for v in nu], "r:",
-              label="synchrotron extrapolated from 30 GHz with beta_s = -2.5 (test F prior)")
+              label="synchrotron extrapolated from 30 GHz\n" r"with $\beta_s$ = -2.5 (test F prior)")
     ax.loglog(nu, [np.sqrt(np.mean((d353 * (v / 353.0) ** 2.0)[:, mask] ** 2)) for v in nu], "m:",
-              label="dust extrapolated from 353 GHz with beta_d = 2.0 (test H prior)")
+              label="dust extrapolated from 353 GHz\n" r"with $\beta_d$ = 2.0 (test H prior)")
     _finish_rms(fig, ax, nu, e, b, nside, (1e-3, 1e3), "Foreground and CMB polarization rms (paper Fig. 3)",
                 fig_dir / "frequency_rms.png")
 
-    fig, ax = plt.subplots(figsize=(7, 5))
+    fig, ax = plt.subplots(figsize=(10, 5))
     ax.loglog(nu, rms(comps("D")["freefree"]), "g-", label="1% polarized free-free (test D)")
     ax.loglog(nu, rms(comps("E")["spinning_dust"]), "c-", label="1% polarized spinning dust (test E)")
     _finish_rms(fig, ax, nu, e, b, nside, (1e-4, 1e2), "Free-free and spinning dust (paper Fig. 7)",

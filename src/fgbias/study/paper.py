@@ -261,7 +261,8 @@ def check_output_folder(out: Path, cfg: StudyConfig) -> None:
         raise ConfigError(f"output path exists and is not a folder: {out}")
     marker = out / "study.json"
     if not marker.is_file():
-        if any(out.iterdir()):
+        # the lock file alone is what a run stopped before its first write leaves
+        if any(p.name != ".fgbias.lock" for p in out.iterdir()):
             raise ConfigError(f"output folder {out} is not empty and holds no fgbias study; choose another --out")
         return
     try:
@@ -293,9 +294,51 @@ def link_case_folders(out: Path, cells: list[CellTasks], results: dict) -> None:
             os.symlink(target, link)
 
 
+def validate_config(cfg: StudyConfig) -> None:
+    """ConfigError for a study that cannot run, found before anything is computed or written."""
+    from fgbias.io import check_nside
+
+    if isinstance(cfg.realizations, bool) or not isinstance(cfg.realizations, int) or cfg.realizations < 1:
+        raise ConfigError(f"--realizations must be at least 1, got {cfg.realizations}")
+    if isinstance(cfg.seed, bool) or not isinstance(cfg.seed, int) or cfg.seed < 0:
+        raise ConfigError(f"--seed must be a non-negative integer, got {cfg.seed}")
+    if cfg.sampler not in ("exact", "gibbs"):
+        raise ConfigError(f"unknown sampler {cfg.sampler!r}: choose exact or gibbs")
+    if not isinstance(cfg.samples, int) or cfg.samples < 1:
+        raise ConfigError(f"the number of samples must be a positive integer, got {cfg.samples}")
+    if not cfg.cases:
+        raise ConfigError("no case to run: --cases is empty")
+    check_nside(cfg.nside, 4, 64)
+    resolve_cases(cfg.cases)
+
+
 def run_paper(out: Path, cfg: StudyConfig, executor: str = "local", workers: int | None = None,
               scheduler: str | None = None, progress: bool = True) -> dict:
-    """Run (or resume) the study into ``out``; returns the table rows and timings."""
+    """Run (or resume) the study into ``out``; returns the table rows and timings.
+
+    Everything is validated first (the configuration, the executor settings, the output
+    folder), so that a bad value leaves nothing behind; the folder is then locked
+    (:func:`fgbias.atomic.folder_lock`) so that a second run on it is refused at once.
+    """
+    from fgbias.atomic import folder_lock
+    from fgbias.study.executors import resolve_executor
+
+    out = Path(out)
+    t_start = time.perf_counter()
+    validate_config(cfg)
+    resolve_executor(executor, workers, scheduler)
+    check_output_folder(out, cfg)
+    tasks, cells = build_tasks(cfg)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ConfigError(f"cannot create the study folder {out}: {err.strerror or err}") from None
+    with folder_lock(out, "study folder"):
+        check_output_folder(out, cfg)  # again: another run may have written it while we waited for the lock
+        return _run_locked(out, cfg, tasks, cells, executor, workers, scheduler, progress, t_start)
+
+
+def _run_locked(out, cfg, tasks, cells, executor, workers, scheduler, progress, t_start) -> dict:
     from fgbias.atomic import atomic_write_json, atomic_write_text
     from fgbias.io import provenance
     from fgbias.study.cache import ResultCache
@@ -303,12 +346,6 @@ def run_paper(out: Path, cfg: StudyConfig, executor: str = "local", workers: int
     from fgbias.study.figures import make_figures
     from fgbias.study.report import write_report
 
-    out = Path(out)
-    if cfg.realizations < 1:
-        raise ConfigError(f"--realizations must be at least 1, got {cfg.realizations}")
-    check_output_folder(out, cfg)
-    tasks, cells = build_tasks(cfg)
-    out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "study.json", {"fingerprint": cfg.fingerprint, "config": cfg.as_dict()})
     t0 = time.perf_counter()
     results = run_tasks(tasks, ResultCache(out / "cache"), executor=executor, workers=workers, scheduler=scheduler,
@@ -324,8 +361,8 @@ def run_paper(out: Path, cfg: StudyConfig, executor: str = "local", workers: int
     t_fig = time.perf_counter() - t1
     stages = stage_timings(tasks, results)
     timings = {"tasks_wall_s": t_tasks, "figures_wall_s": t_fig, "stages": stages,
-               "executor": executor, "workers": workers}
+               "executor": executor, "workers": workers, "total_wall_s": time.perf_counter() - t_start}
     prov = provenance(study=cfg.as_dict(), fingerprint=cfg.fingerprint)
     atomic_write_json(out / "provenance.json", {**prov, "timings": timings})
-    write_report(out, rows, figures, prov, timings)
+    write_report(out, rows, figures, prov, timings, table_markdown(rows), cfg.as_dict())
     return {"rows": rows, "timings": timings, "figures": figures}
