@@ -46,6 +46,8 @@ def test_layout_and_headers(sim_dir: Path) -> None:
     expected = {f"maps/{c}.fits" for c in PLANCK}
     expected |= {f"truth/{c}/{k}.fits" for c in PLANCK for k in ("cmb", "synchrotron", "dust", "total")}
     expected |= {"truth/cmb.fits", "mask.fits", "noise.json", "config.resolved.toml", "provenance.json"}
+    # the true spectral indices (test 1: power-law synchrotron and dust) and fgbias's marker
+    expected |= {"truth/beta_synchrotron.fits", "truth/beta_dust.fits", ".fgbias-output"}
     assert names == expected
     for c in PLANCK:
         for rel in (f"maps/{c}.fits", f"truth/{c}/total.fits", f"truth/{c}/dust.fits"):
@@ -269,10 +271,18 @@ def test_existing_output_folder(tmp_path: Path, capsys) -> None:
     assert err.count("\n") == 1 and "already exists" in err and str(out) in err
     assert {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in out.iterdir()} == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["DIR"]
-    # with --overwrite the folder is replaced whole
-    assert run_cli(["simulate", "--test", "1", "--nside", "4", "--out", out, "--overwrite"]) == 0
-    assert not (out / "keep.txt").exists() and (out / "maps" / "P030.fits").is_file()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["DIR"]
+    # --overwrite does not replace a folder that fgbias did not write
+    assert run_cli(["simulate", "--test", "1", "--nside", "4", "--out", out, "--overwrite"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "fgbias did not write" in err
+    assert {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in out.iterdir()} == before
+    # a folder fgbias wrote is replaced whole
+    mine = tmp_path / "MINE"
+    assert run_cli(["simulate", "--test", "1", "--nside", "4", "--out", mine]) == 0
+    (mine / "keep.txt").write_text("added by hand")
+    assert run_cli(["simulate", "--test", "1", "--nside", "4", "--out", mine, "--overwrite"]) == 0
+    assert not (mine / "keep.txt").exists() and (mine / "maps" / "P030.fits").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["DIR", "MINE"]
 
 
 def test_failure_while_writing_leaves_nothing(tmp_path: Path, monkeypatch) -> None:

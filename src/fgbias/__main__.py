@@ -2,7 +2,15 @@
 
 import sys
 
-from fgbias.cli import main
+if __name__ == "__main__":  # not in a worker process that re-imports this module as __mp_main__
+    from fgbias.errors import Interrupted, install_signal_handlers
 
-if __name__ == "__main__":
+    # Before the (slow) imports of the command: a Ctrl-C or SIGTERM during start-up also ends
+    # in one line and status 128 + signal, not a traceback.
+    install_signal_handlers()
+    try:
+        from fgbias.cli import main
+    except Interrupted as exc:
+        sys.stderr.write(f"fgbias: {'interrupted' if exc.signum == 2 else 'terminated'} by signal {exc.signum}\n")
+        sys.exit(128 + exc.signum)
     sys.exit(main())

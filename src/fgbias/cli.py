@@ -16,7 +16,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from fgbias.errors import FgbiasError
+from fgbias.errors import FgbiasError, Interrupted, install_signal_handlers
 
 app = typer.Typer(
     name="fgbias",
@@ -128,40 +128,6 @@ REPORT_TO = "the fgbias developers (the project's issue tracker)"
 DEBUG_ENV = "FGBIAS_DEBUG"
 
 
-class Interrupted(BaseException):
-    """SIGINT or SIGTERM arrived: unwinds the stack (so every ``finally`` and temporary-folder
-    clean-up runs) and becomes exit status 128 + signal number in :func:`main`.
-
-    A BaseException, like KeyboardInterrupt, so that no ``except Exception`` swallows it, and
-    not a KeyboardInterrupt, so that the command-line library does not turn it into a return
-    code of its own.
-    """
-
-    def __init__(self, signum: int) -> None:
-        super().__init__(signum)
-        self.signum = int(signum)
-
-
-def _raise_interrupted(signum, _frame) -> None:
-    raise Interrupted(signum)
-
-
-def _install_signal_handlers() -> dict:
-    """SIGINT and SIGTERM raise :class:`Interrupted` (only possible in the main thread)."""
-    import signal
-    import threading
-
-    old = {}
-    if threading.current_thread() is not threading.main_thread():
-        return old
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        try:
-            old[sig] = signal.signal(sig, _raise_interrupted)
-        except (ValueError, OSError):  # pragma: no cover - exotic embedding
-            pass
-    return old
-
-
 def _restore_signal_handlers(old: dict) -> None:
     import signal
 
@@ -221,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     args = [a for a in args if a != "--debug"]
     io.COMMAND_LINE = ["fgbias", *args]
     configure_threads()
-    old_handlers = _install_signal_handlers()
+    old_handlers = install_signal_handlers()
     try:
         status = app(args=args, standalone_mode=False)
     except FgbiasError as exc:

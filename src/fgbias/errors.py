@@ -2,8 +2,9 @@
 
 Every problem with the user's input (a config file, a map, a command-line value) raises
 :class:`FgbiasError` (or a subclass).  The command-line layer catches it, prints one line
-``fgbias: error: <message>`` and exits with status 2, without a traceback.  Anything else
-that escapes is a bug in fgbias and keeps its traceback.
+``fgbias: error: <message>`` and exits with status 2, without a traceback.  SIGINT and SIGTERM
+raise :class:`Interrupted` (exit status 128 + the signal).  Anything else that escapes is a bug
+in fgbias: one line naming where to report it (the traceback with ``--debug``).
 """
 
 from __future__ import annotations
@@ -21,3 +22,40 @@ class ConfigError(FgbiasError):
 
 class MapError(FgbiasError):
     """A map that cannot be used: wrong length, NaN pixels, unknown unit, bad Nside."""
+
+
+class Interrupted(BaseException):
+    """SIGINT or SIGTERM arrived: unwinds the stack (so every ``finally`` and temporary-folder
+    clean-up runs) and becomes exit status 128 + signal number in :func:`fgbias.cli.main`.
+
+    A BaseException, like KeyboardInterrupt, so that no ``except Exception`` swallows it, and
+    not a KeyboardInterrupt, so that the command-line library does not turn it into a return
+    code of its own.
+    """
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = int(signum)
+
+
+def _raise_interrupted(signum, _frame) -> None:
+    raise Interrupted(signum)
+
+
+def install_signal_handlers() -> dict:
+    """Make SIGINT and SIGTERM raise :class:`Interrupted`; returns the previous handlers.
+
+    Only the main thread may set handlers; elsewhere this does nothing.
+    """
+    import signal
+    import threading
+
+    old: dict = {}
+    if threading.current_thread() is not threading.main_thread():
+        return old
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            old[sig] = signal.signal(sig, _raise_interrupted)
+        except (ValueError, OSError):  # pragma: no cover - exotic embedding
+            pass
+    return old

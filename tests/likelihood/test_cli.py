@@ -122,5 +122,11 @@ def test_existing_output_is_kept(tmp_path, capsys):
     code, io = _run(["likelihood", sep, "--param", "tau", "--out", out], capsys)
     assert code == 2 and "already exists" in io.err
     assert (out / "keep.txt").exists()
+    # --overwrite replaces only a folder that fgbias wrote: this one is the user's
     code, io = _run(["likelihood", sep, "--param", "tau", "--out", out, "--overwrite"], capsys)
-    assert code == 0 and (out / "tau_summary.json").exists() and not (out / "keep.txt").exists()
+    assert code == 2 and "fgbias did not write" in io.err and (out / "keep.txt").read_text() == "x"
+    mine = tmp_path / "mine"
+    assert _run(["likelihood", sep, "--param", "tau", "--out", mine], capsys)[0] == 0
+    (mine / "tau_summary.json").write_text("old")
+    code, io = _run(["likelihood", sep, "--param", "tau", "--out", mine, "--overwrite"], capsys)
+    assert code == 0 and (mine / "tau_summary.json").read_text() != "old"

@@ -252,7 +252,10 @@ def run_gibbs(sm: SeparationModel, d: np.ndarray, w: np.ndarray, n_samples: int,
 
 def diagnostics(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rank-normalized split R-hat and bulk ESS (arviz) of ``x`` (chains, draws, ...) per element."""
-    import arviz as az
+    with warnings.catch_warnings():
+        # arviz announces its refactor with a FutureWarning at import: noise on the user's stderr
+        warnings.simplefilter("ignore", FutureWarning)
+        import arviz as az
 
     shape = x.shape[2:]
     flat = np.asarray(x, dtype=np.float64).reshape(x.shape[0], x.shape[1], -1)

@@ -307,6 +307,7 @@ def _init_local_worker(blas_threads: int | None, parent_pid: int | None = None) 
     # Ctrl-C reaches the whole process group: the driver alone handles it (and ends the workers),
     # so that the user sees one line instead of one traceback per worker.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # the driver's SIGTERM ends a worker at once
     if parent_pid is not None:
         end_with_parent(parent_pid)
 
