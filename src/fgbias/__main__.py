@@ -11,6 +11,9 @@ if __name__ == "__main__":  # not in a worker process that re-imports this modul
     try:
         from fgbias.cli import main
     except Interrupted as exc:
-        sys.stderr.write(f"fgbias: {'interrupted' if exc.signum == 2 else 'terminated'} by signal {exc.signum}\n")
+        import signal
+
+        what = "interrupted" if exc.signum == signal.SIGINT else "terminated"
+        sys.stderr.write(f"fgbias: {what} by {signal.Signals(exc.signum).name}; nothing partial was kept\n")
         sys.exit(128 + exc.signum)
     sys.exit(main())

@@ -1,0 +1,200 @@
+"""Issue 11: interrupts and kills -- exit status, one line, no partial output, no orphan, resumable.
+
+The commands run as real processes (``python -m fgbias ...``) and get real signals.  A killed
+or interrupted ``fgbias paper`` must leave no worker process behind within 10 s, whatever the
+executor, and its rerun must give exactly the results of an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+
+from fgbias.atomic import FolderInUseError, folder_lock
+from fgbias.cli import main
+from fgbias.study.paper import quick_config, run_paper
+
+ROOT = Path(__file__).resolve().parents[2]
+ENV = {**os.environ, "PYTHONPATH": str(ROOT / "src") + os.pathsep + os.environ.get("PYTHONPATH", "")}
+#: The study of these tests: `fgbias paper --quick --cases 1 --nside 8` (8 tasks of about a second).
+ARGS = ["--quick", "--cases", "1", "--nside", "8", "--no-progress"]
+CFG = dict(cases=("1",), nside=8, realizations=1, seed=2012, sampler="exact")
+
+
+class _Reader:
+    """Collects a pipe's lines in a thread (so the child never blocks on a full pipe)."""
+
+    def __init__(self, pipe) -> None:
+        self.lines: list[str] = []
+        self._t = threading.Thread(target=self._run, args=(pipe,), daemon=True)
+        self._t.start()
+
+    def _run(self, pipe) -> None:
+        for line in iter(pipe.readline, ""):
+            self.lines.append(line)
+
+    def text(self) -> str:
+        self._t.join(5)
+        return "".join(self.lines)
+
+
+def _start(args: list[str]) -> tuple[subprocess.Popen, _Reader]:
+    proc = subprocess.Popen([sys.executable, "-m", "fgbias", *map(str, args)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
+    return proc, _Reader(proc.stderr)
+
+
+def _wait_for(cond, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return
+        time.sleep(0.05)
+    pytest.fail(f"timed out waiting for {what}")
+
+
+def _busy(proc: subprocess.Popen, cpu_s: float) -> bool:
+    """The process has used ``cpu_s`` of CPU: it is past the interpreter start (handlers set)."""
+    try:
+        t = psutil.Process(proc.pid).cpu_times()
+    except psutil.NoSuchProcess:
+        return True
+    return t.user + t.system >= cpu_s
+
+
+def _expected_status(sig: int) -> int:
+    return -signal.SIGKILL if sig == signal.SIGKILL else 128 + sig
+
+
+def _check_message(err: str, sig: int) -> None:
+    assert "Traceback" not in err, err
+    if sig == signal.SIGKILL:
+        return
+    last = err.strip().splitlines()[-1]
+    word = "interrupted by SIGINT" if sig == signal.SIGINT else "terminated by SIGTERM"
+    assert last.startswith("fgbias: ") and word in last, err
+    # one line of ours: nothing else of this process after the study's own log lines
+    assert sum("fgbias: " in ln and ("interrupted" in ln or "terminated" in ln) for ln in err.splitlines()) == 1
+
+
+@pytest.fixture(scope="module")
+def sim4(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("sig") / "sim"
+    assert main(["simulate", "--test", "1", "--nside", "4", "--out", str(out)]) == 0
+    return out
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_separate_interrupted(sig, sim4, tmp_path):
+    outs = tmp_path / "outs"
+    outs.mkdir()
+    # a Gibbs run of minutes: the signal comes while it computes
+    proc, err = _start(["separate", sim4, "--out", outs / "SEP", "--sampler", "gibbs", "--samples", "500000",
+                        "--chains", "1"])
+    _wait_for(lambda: _busy(proc, 1.5), 60, "the separation to start")
+    assert proc.poll() is None
+    proc.send_signal(sig)
+    assert proc.wait(30) == _expected_status(sig)
+    text = err.text()
+    assert text.strip().count("\n") == 0, text  # exactly one line
+    _check_message(text, sig)
+    assert list(outs.iterdir()) == []  # no output, no hidden temporary
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("ref") / "study"
+    run_paper(out, quick_config(**CFG), executor="serial", progress=False)
+    return out
+
+
+def _descendants(pid: int) -> list[psutil.Process]:
+    try:
+        return psutil.Process(pid).children(recursive=True)
+    except psutil.NoSuchProcess:
+        return []
+
+
+def _interrupt_paper(sig: int, out: Path, extra: list[str], min_children: int) -> None:
+    proc, err = _start(["paper", "--out", out, *ARGS, *extra])
+    # wait until the workers exist and the study has started computing
+    _wait_for(lambda: proc.poll() is not None or ("computing" in "".join(err.lines)
+                                                   and len(_descendants(proc.pid)) >= min_children),
+              120, "the study's workers")
+    assert proc.poll() is None, err.text()
+    kids = _descendants(proc.pid)
+    proc.send_signal(sig)
+    assert proc.wait(60) == _expected_status(sig)
+    _check_message(err.text(), sig)
+    # no worker survives its driver by more than 10 s
+    _, alive = psutil.wait_procs(kids, timeout=10)
+    survivors = []
+    for p in alive:
+        try:
+            if p.status() != psutil.STATUS_ZOMBIE:  # a zombie computes nothing; init reaps it
+                survivors.append(" ".join(p.cmdline())[:200])
+                p.kill()
+        except psutil.Error:
+            pass
+    assert survivors == [], survivors
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL])
+def test_paper_interrupted_leaves_no_process_and_resumes(sig, reference, tmp_path):
+    out = tmp_path / "study"
+    _interrupt_paper(sig, out, ["--executor", "local", "--workers", "2"], min_children=2)
+    # the rerun (a SIGKILL leaves its lock file: it must not block) gives the reference results
+    res = run_paper(out, quick_config(**CFG), executor="serial", progress=False)
+    assert res["rows"] == json.loads((reference / "table.json").read_text())
+    assert (out / "table.json").read_text() == (reference / "table.json").read_text()
+    for p in (out / "cache").iterdir():
+        assert not p.name.startswith("."), f"leftover temporary {p.name}"
+
+
+def test_paper_killed_with_dask_local_cluster_leaves_no_process(tmp_path):
+    pytest.importorskip("distributed")
+    _interrupt_paper(signal.SIGKILL, tmp_path / "study", ["--executor", "dask", "--workers", "2"], min_children=2)
+
+
+# --------------------------------------------------------------------------- the lock
+
+
+def test_second_run_on_a_folder_in_use_is_refused(tmp_path, capsys):
+    out = tmp_path / "study"
+    out.mkdir()
+    with folder_lock(out, "study folder"):
+        rc = main(["paper", "--out", str(out), *ARGS])
+        err = capsys.readouterr().err
+    assert rc == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "in use" in lines[0] and str(os.getpid()) in lines[0] and "Traceback" not in err
+    # nothing was written: no study.json, no cache
+    assert sorted(p.name for p in out.iterdir()) == [".fgbias.lock"]
+
+
+def test_lock_of_a_dead_process_does_not_block(tmp_path):
+    out = tmp_path / "study"
+    out.mkdir()
+    code = ("import sys, time; from fgbias.atomic import folder_lock\n"
+            "with folder_lock(sys.argv[1]):\n    print('locked', flush=True); time.sleep(600)\n")
+    holder = subprocess.Popen([sys.executable, "-c", code, str(out)], stdout=subprocess.PIPE, text=True, env=ENV)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        with pytest.raises(FolderInUseError, match=f"pid {holder.pid}"):
+            with folder_lock(out):
+                pass
+    finally:
+        holder.kill()
+        holder.wait(10)
+    assert (out / ".fgbias.lock").is_file()  # the dead holder's file is still there ...
+    with folder_lock(out):  # ... and does not block
+        pass
