@@ -20,9 +20,13 @@ import healpy as hp
 import numpy as np
 import pytest
 
-from conftest import run_cli
 from fgbias.atomic import MARKER
+from fgbias.cli import main
 from fgbias.io import read_map, write_map
+
+
+def run_cli(argv: list) -> int:
+    return main([str(a) for a in argv])
 
 
 def _snapshot(root: Path) -> dict[str, tuple[str, int]]:

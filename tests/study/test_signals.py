@@ -152,6 +152,8 @@ def _interrupt_paper(sig: int, out: Path, extra: list[str], min_children: int) -
 def test_paper_interrupted_leaves_no_process_and_resumes(sig, reference, tmp_path):
     out = tmp_path / "study"
     _interrupt_paper(sig, out, ["--executor", "local", "--workers", "2"], min_children=2)
+    if sig != signal.SIGKILL:  # a driver that could clean up left no partial result
+        assert [p.name for p in (out / "cache").iterdir() if p.name.startswith(".")] == []
     # the rerun (a SIGKILL leaves its lock file: it must not block) gives the reference results
     res = run_paper(out, quick_config(**CFG), executor="serial", progress=False)
     assert res["rows"] == json.loads((reference / "table.json").read_text())

@@ -528,7 +528,14 @@ def run_tasks(
     logger.info("%d tasks: %d found in %s, %d to compute", len(order), n_cached, cache.root, len(todo))
 
     if todo:
-        _compute(todo, results, cache, kind, nworkers, scheduler, progress, blas_threads, connect_timeout, len(order))
+        try:
+            _compute(todo, results, cache, kind, nworkers, scheduler, progress, blas_threads, connect_timeout,
+                     len(order))
+        except BaseException:
+            # interrupted: the workers are ended by now, so their unfinished temporaries can go
+            with contextlib.suppress(Exception):
+                cache.sweep()
+            raise
 
     for stage, s in stage_timings(order, results).items():
         logger.info(
