@@ -1,7 +1,9 @@
 """The ``fgbias`` command: a thin layer over the Python API.
 
 Every user error (:class:`fgbias.errors.FgbiasError`) becomes one line on stderr,
-``fgbias: error: <problem and value>``, and exit status 2, with no traceback. Commands that
+``fgbias: error: <problem and value>``, and exit status 2, with no traceback; SIGINT and SIGTERM
+become one line and status 130 and 143; any other exception is a bug, reported in one line that
+names the file holding its traceback (printed too under ``--debug`` or ``FGBIAS_DEBUG=1``). Commands that
 write a folder build it under a temporary name and rename it when complete, so a failed run
 leaves nothing behind.
 """
@@ -21,7 +23,9 @@ from fgbias.errors import FgbiasError, Interrupted, install_signal_handlers
 app = typer.Typer(
     name="fgbias",
     help="Bias on r and tau from mis-modelled polarized Galactic foregrounds "
-    "(Armitage-Caplan et al. 2012): simulate, separate, likelihood, and the paper's study.",
+    "(Armitage-Caplan et al. 2012): simulate, separate, likelihood, and the paper's study. "
+    "Exit status: 0 done, 2 bad input (one line, nothing written), 130/143 interrupted (SIGINT/SIGTERM), "
+    "1 internal error (--debug or FGBIAS_DEBUG=1 prints its traceback).",
     add_completion=False,
     no_args_is_help=True,
     pretty_exceptions_enable=False,
@@ -204,6 +208,9 @@ def main(argv: list[str] | None = None) -> int:
         return exc.exit_code
     except Exception as exc:
         # usage errors of the command-line parser (click, vendored by recent typer releases)
+        if "click" in type(exc).__module__ and type(exc).__name__ == "NoArgsIsHelpError":
+            typer.echo(exc.format_message(), err=True)  # the help itself, not an error line
+            return 2
         if "click" in type(exc).__module__ and hasattr(exc, "format_message"):
             typer.echo(f"fgbias: error: {exc.format_message()}", err=True)
             return 2

@@ -339,6 +339,7 @@ def run_paper(out: Path, cfg: StudyConfig, executor: str = "local", workers: int
 
 
 def _run_locked(out, cfg, tasks, cells, executor, workers, scheduler, progress, t_start) -> dict:
+    """The study proper, run while this process holds the lock of ``out``."""
     from fgbias.atomic import atomic_write_json, atomic_write_text
     from fgbias.io import provenance
     from fgbias.study.cache import ResultCache
