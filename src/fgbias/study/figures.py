@@ -93,7 +93,8 @@ def _plot_curves(ax, idx, results, cases, r_in, title):
                 Line2D([], [], color="0.3", ls="--", marker="|", ms=8),
                 Line2D([], [], color="k", lw=0.8, alpha=0.5)]
     labels += ["ours: mean ± σ", "paper: mean ± σ", "paper: 95% upper limit", f"input r = {r_in:g}"]
-    ax.legend(handles, labels, fontsize=7, loc="center right")
+    # lower right: empty in every panel (the posteriors fall to zero by r ~ 0.25, the markers sit above 1)
+    ax.legend(handles, labels, fontsize=7, loc="lower right")
 
 
 def _r_figures(fig_dir, cells, results, cfg) -> list[str]:
