@@ -126,7 +126,9 @@ def test_killed_run_resumes_without_recomputing(tmp_path):
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     assert 3 <= done < n_tasks, f"kill came too late or too early ({done} of {n_tasks} done)"
-    finished = {p.name for p in (out / "cache").glob("*") if (p / "_result.json").is_file()}
+    # a hidden temporary killed after its record was written but before its rename is not finished
+    finished = {p.name for p in (out / "cache").glob("*")
+                if (p / "_result.json").is_file() and not p.name.startswith(".")}
     res = run_paper(out, StudyConfig(**SMALL), executor="serial", progress=False)
     computed = sum(s["computed"] for s in res["timings"]["stages"].values())
     assert computed == n_tasks - len(finished)
