@@ -1,7 +1,9 @@
 """The ``fgbias`` command: a thin layer over the Python API.
 
 Every user error (:class:`fgbias.errors.FgbiasError`) becomes one line on stderr,
-``fgbias: error: <problem and value>``, and exit status 2, with no traceback. Commands that
+``fgbias: error: <problem and value>``, and exit status 2, with no traceback; SIGINT and SIGTERM
+become one line and status 130 and 143; any other exception is a bug, reported in one line that
+names the file holding its traceback (printed too under ``--debug`` or ``FGBIAS_DEBUG=1``). Commands that
 write a folder build it under a temporary name and rename it when complete, so a failed run
 leaves nothing behind.
 """
@@ -9,18 +11,21 @@ leaves nothing behind.
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
-from fgbias.errors import FgbiasError
+from fgbias.errors import FgbiasError, Interrupted, install_signal_handlers
 
 app = typer.Typer(
     name="fgbias",
     help="Bias on r and tau from mis-modelled polarized Galactic foregrounds "
-    "(Armitage-Caplan et al. 2012): simulate, separate, likelihood, and the paper's study.",
+    "(Armitage-Caplan et al. 2012): simulate, separate, likelihood, and the paper's study. "
+    "Exit status: 0 done, 2 bad input (one line, nothing written), 130/143 interrupted (SIGINT/SIGTERM), "
+    "1 internal error (--debug or FGBIAS_DEBUG=1 prints its traceback).",
     add_completion=False,
     no_args_is_help=True,
     pretty_exceptions_enable=False,
@@ -61,10 +66,14 @@ def simulate_cmd(
     overwrite: Annotated[bool, typer.Option("--overwrite", help="replace an existing output folder")] = False,
 ) -> None:
     """Simulate the multi-frequency Q/U sky of one test case and write it to a folder."""
+    from fgbias.atomic import check_output
     from fgbias.config import get_case
-    from fgbias.sky.simulate import simulate, write_simulation
+    from fgbias.sky.simulate import check_run, simulate, write_simulation
 
+    # every input is checked before anything is computed or written
     case = get_case(test)
+    check_run(r, seed, realization)
+    check_output(out, overwrite, inputs=(Path(test),) if Path(test).suffix == ".toml" else ())
     sky = simulate(case, r=r, seed=seed, nside=nside, realization=realization)
     write_simulation(sky, out, overwrite=overwrite)
     typer.echo(f"wrote {out}: case {case.id}, r = {r:g}, seed {seed}, Nside {sky.nside}, "
@@ -117,33 +126,103 @@ def bench_cmd(
 _register_optional()
 
 
+#: Where a user reports a bug (named in the one line of an unexpected error).
+REPORT_TO = "the fgbias developers (the project's issue tracker)"
+#: Environment variable that, like ``--debug``, shows the traceback of an unexpected error.
+DEBUG_ENV = "FGBIAS_DEBUG"
+
+
+def _restore_signal_handlers(old: dict) -> None:
+    import signal
+
+    for sig, handler in old.items():
+        try:
+            signal.signal(sig, handler)
+        except (ValueError, OSError, TypeError):  # pragma: no cover
+            pass
+
+
+def _signal_name(signum: int) -> str:
+    import signal
+
+    try:
+        return signal.Signals(signum).name
+    except ValueError:  # pragma: no cover
+        return f"signal {signum}"
+
+
+def _report_internal_error(exc: BaseException, debug: bool) -> int:
+    """The last resort: one line naming the bug and where to report it (traceback on --debug)."""
+    import tempfile
+    import traceback
+
+    text = "".join(traceback.format_exception(exc))
+    where = ""
+    try:
+        fd, path = tempfile.mkstemp(prefix="fgbias-crash-", suffix=".txt")
+        with os.fdopen(fd, "w") as fh:
+            fh.write(f"command: {' '.join(map(str, sys.argv))}\n\n{text}")
+        where = f"; the traceback is in {path}"
+    except OSError:
+        pass
+    if debug:
+        sys.stderr.write(text)
+    first = (str(exc).strip().splitlines() or [""])[0]
+    typer.echo(f"fgbias: internal error: {type(exc).__name__}: {first} -- this is a bug in fgbias, please "
+               f"report it to {REPORT_TO}{where} (rerun with --debug or {DEBUG_ENV}=1 to print it)", err=True)
+    return 1
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point: run the app, turning user errors into one line and exit status 2."""
+    """Entry point: run the app and return its exit status.
+
+    * a user error (:class:`FgbiasError`, a bad option): one line and status 2;
+    * SIGINT / SIGTERM: one line and status 130 / 143 (128 + the signal), after the clean-up of
+      every temporary (no partial output is left);
+    * anything else is a bug: one line naming where to report it and the file holding the
+      traceback, status 1; ``--debug`` (anywhere on the command line) or ``FGBIAS_DEBUG=1``
+      also prints the traceback.
+    """
     from fgbias import io
     from fgbias.threads import configure_threads
 
-    io.COMMAND_LINE = ["fgbias", *(sys.argv[1:] if argv is None else argv)]
+    args = [str(a) for a in (sys.argv[1:] if argv is None else argv)]
+    debug = "--debug" in args or os.environ.get(DEBUG_ENV, "").strip() not in ("", "0")
+    args = [a for a in args if a != "--debug"]
+    io.COMMAND_LINE = ["fgbias", *args]
     configure_threads()
+    old_handlers = install_signal_handlers()
     try:
-        app(args=argv, standalone_mode=False)
+        status = app(args=args, standalone_mode=False)
     except FgbiasError as exc:
         typer.echo(f"fgbias: error: {exc}", err=True)
         return exc.exit_code
-    except KeyboardInterrupt:
-        typer.echo("fgbias: interrupted", err=True)
+    except Interrupted as exc:
+        what = "interrupted" if exc.signum == 2 else "terminated"
+        typer.echo(f"fgbias: {what} by {_signal_name(exc.signum)}; nothing partial was kept", err=True)
+        return 128 + exc.signum
+    except KeyboardInterrupt:  # a SIGINT delivered before the handler was installed
+        typer.echo("fgbias: interrupted by SIGINT; nothing partial was kept", err=True)
         return 130
     except typer.Exit as exc:  # pragma: no cover - typer control flow
         return exc.exit_code
     except Exception as exc:
         # usage errors of the command-line parser (click, vendored by recent typer releases)
+        if "click" in type(exc).__module__ and type(exc).__name__ == "NoArgsIsHelpError":
+            typer.echo(exc.format_message(), err=True)  # the help itself, not an error line
+            return 2
         if "click" in type(exc).__module__ and hasattr(exc, "format_message"):
             typer.echo(f"fgbias: error: {exc.format_message()}", err=True)
             return 2
         if "click" in type(exc).__module__ and type(exc).__name__ == "Abort":
             typer.echo("fgbias: aborted", err=True)
             return 1
-        raise
-    return 0
+        return _report_internal_error(exc, debug)
+    finally:
+        _restore_signal_handlers(old_handlers)
+    # typer returns the status of a command that stopped early (typer.Exit, an interrupt it
+    # caught itself); dropping it would turn an interrupted run into a success.
+    return status if isinstance(status, int) else 0
 
 
 def _entry() -> None:  # pragma: no cover

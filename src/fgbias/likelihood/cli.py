@@ -96,8 +96,8 @@ def run_likelihood(
     ``noise`` names the hand-off (:mod:`fgbias.separation.handoff`): which of the separation's
     covariances of the CMB map is used as ``N`` (default :data:`DEFAULT_HANDOFF`).
     """
+    from fgbias.atomic import atomic_directory, check_output
     from fgbias.separation.handoff import DEFAULT_HANDOFF, get_handoff
-    from fgbias.atomic import atomic_directory
     from fgbias.io import provenance, write_json
     from fgbias.likelihood.pixlike import PixelLikelihood, default_r_grid
     from fgbias.likelihood.plot import plot_curve, plot_surface
@@ -114,6 +114,8 @@ def run_likelihood(
     r_grid = None if r_max is None else default_r_grid(r_max, points)
     noise, fallback = _choose_noise(Path(sepdir), noise, DEFAULT_HANDOFF)
     get_handoff(noise)
+    # the output folder before any reading: --out SEPDIR --overwrite must not destroy the input
+    check_output(Path(out), overwrite, inputs=(Path(sepdir), mask))
 
     cmb, cov, mk, mpath = _read_inputs(Path(sepdir), mask, noise)
     lik = PixelLikelihood(cmb, cov, mk, regularization=regularization)
@@ -150,7 +152,7 @@ def run_likelihood(
     summary["units"] = {"r": "dimensionless", "tau": "dimensionless", "maps": "uK_CMB", "covariance": "uK_CMB^2"}
     summary["provenance"] = provenance(stage="likelihood")
 
-    with atomic_directory(Path(out), overwrite=overwrite) as tmp:
+    with atomic_directory(Path(out), overwrite=overwrite, inputs=(Path(sepdir), mask)) as tmp:
         _write_csv(tmp / f"{tag}_grid.csv", header, cols, comment)
         write_json(tmp / f"{tag}_summary.json", summary)
         if param == "r,tau":
