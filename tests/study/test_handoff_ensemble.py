@@ -50,7 +50,7 @@ def test_response_is_calibrated(ensemble):
     s = _stats(ensemble, "1", 0.1, "response")
     sd = s["chi2_per_n_expected_sd"]
     assert abs(s["r_ml"] - 0.1) < 2 * s["r_ml_se"]
-    assert abs(s["chi2_per_n"] - 1) < sd
+    assert abs(s["chi2_per_n"] - 1) < sd and s["checks"]["chi2_ok"]
     assert abs(s["z2_mean"] - 1) < 0.05
     s0 = _stats(ensemble, "1", 0.0, "response")
     assert abs(s0["r_ml"]) < 2 * s0["r_ml_se"]
@@ -62,7 +62,7 @@ def test_marginal_fails_the_same_checks(ensemble):
     sd = s["chi2_per_n_expected_sd"]
     assert 0.1 - s["r_ml"] > 3 * s["r_ml_se"]
     assert 1 - s["chi2_per_n"] > 3 * sd
-    assert not s["checks"]["unbiased"]
+    assert not s["checks"]["unbiased_ml"] and not s["checks"]["chi2_ok"]
 
 
 def test_ensemble_table_and_defaults(ensemble):
