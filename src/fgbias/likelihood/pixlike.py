@@ -17,6 +17,12 @@ slightly negative r included.
 tau (r fixed).  One Cholesky of ``S(tau) + N`` per tau of the shipped grid (35 values,
 0.03..0.20); ``ln det`` from the factor's diagonal, the quadratic form from one triangular solve.
 
+Fast path (default).  Unless ``dense=True`` (``--exact-dense``), the tau likelihood and, where
+its truncation criterion allows, the r likelihood use the low-rank (Woodbury) forms of
+:mod:`fgbias.likelihood.lowrank`: one Cholesky of a fixed part per map and small k x k
+problems per point, the parameter dependence above a multipole ``l_cut`` (chosen by a stated
+criterion) held at a fiducial value.  The dense forms above stay as the exact reference.
+
 Numerics: Cholesky and triangular solves only, no explicit inverse.  If ``S + N`` is not
 positive definite a :class:`~fgbias.errors.FgbiasError` says so; ``regularization`` (uK_CMB^2)
 adds that much white noise to the diagonal of ``N``, only when asked.
@@ -34,6 +40,8 @@ import scipy.linalg as sla
 from scipy.linalg import lapack
 
 from fgbias.errors import FgbiasError, MapError
+from fgbias.likelihood import lowrank
+from fgbias.progress import progress_bar
 from fgbias.io import nside_of_length
 from fgbias.likelihood.signal import SignalGeometry, signal_geometry
 from fgbias.likelihood.summary import CONTAINED_DLNL, LikelihoodCurve, LikelihoodSurface
@@ -95,6 +103,8 @@ class _RFactor:
     logdet_a: float
     setup_s: float
 
+    method = "dense"
+
     @property
     def r_min(self) -> float:
         """Smallest r at which ``S + N`` stays positive definite (``-1/lambda_max``)."""
@@ -105,6 +115,14 @@ class _RFactor:
         """``y = V^T L^-1 m`` for data columns (n, k)."""
         z = sla.solve_triangular(self.chol, data, lower=True, check_finite=False)
         return self.vecs.T @ z
+
+    def squared_projections(self, data: np.ndarray) -> np.ndarray:
+        """``y^2`` (n, k), what :meth:`lnl` needs, for data columns (n, k)."""
+        return self.project(data) ** 2
+
+    def exact_fn(self, y2: np.ndarray) -> _RExact:
+        """ln L(r) of one map (column ``y2``), without the n x n factors."""
+        return _RExact(self, y2)
 
     def lnl(self, r: np.ndarray, y2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """ln L and the quadratic form, shape (k, r.size), for squared projections y2 (n, k)."""
@@ -148,6 +166,12 @@ class PixelLikelihood:
         ``tau -> (scalar, tensor at r = 1)``; default :func:`fgbias.spectra.scalar_tensor`.
     taus : array_like, optional
         Optical depths at which ``spectra`` can be evaluated; default the shipped grid.
+    dense : bool
+        Use the dense exact forms for r and tau (the reference) instead of the low-rank ones
+        of :mod:`fgbias.likelihood.lowrank` (default False).
+    l_cut : int, optional
+        Multipole split of the low-rank forms; default
+        :func:`fgbias.likelihood.lowrank.default_l_cut` (by cost).
 
     Notes
     -----
@@ -166,6 +190,8 @@ class PixelLikelihood:
         pixwin: bool = True,
         spectra: SpectraFn | None = None,
         taus=None,
+        dense: bool = False,
+        l_cut: int | None = None,
     ) -> None:
         t0 = time.perf_counter()
         m = np.asarray(cmb_map, dtype=np.float64)
@@ -189,6 +215,8 @@ class PixelLikelihood:
         self.lmax = lmax
         self.pixwin = bool(pixwin)
         self.regularization = reg
+        self.dense = bool(dense)
+        self.l_cut = l_cut
         self._spectra = spectra or (lambda tau: scalar_tensor(tau))
         self._taus = np.asarray(tau_grid() if taus is None else taus, dtype=float)
         self.data = np.concatenate([m[0, keep], m[1, keep]])
@@ -253,7 +281,10 @@ class PixelLikelihood:
 
         Returns arrays of length ``n_maps`` (1 for the instance's own map).
         """
-        data = self._data_matrix(maps)
+        return self._dense_at(r, tau, self._data_matrix(maps))
+
+    def _dense_at(self, r: float, tau: float, data: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Dense ``ln L`` and quadratic form at (r, tau) for data columns (n, n_maps)."""
         chol = _cholesky(self.total_covariance(r, tau), f"r={r:g}, tau={tau:g}")
         z = sla.solve_triangular(chol, data, lower=True, check_finite=False)
         quad = np.sum(z * z, axis=0)
@@ -273,7 +304,14 @@ class PixelLikelihood:
         self._rfactors = {tau: fac}  # keep one: each holds two n x n matrices
         return fac
 
-    def _make_rfactor(self, tau: float) -> _RFactor:
+    def _make_rfactor(self, tau: float):
+        if not self.dense:
+            fac = self._low_rank_rfactor(tau)
+            if fac is not None:
+                return fac
+        return self._dense_rfactor(tau)
+
+    def _dense_rfactor(self, tau: float) -> _RFactor:
         t0 = time.perf_counter()
         scalar, tensor = self._spectra(tau)
         s_scalar, s_tensor = self.geometry.covariances([(scalar.ee, scalar.bb), (tensor.ee, tensor.bb)], self.pixwin)
@@ -317,8 +355,9 @@ class PixelLikelihood:
         reused = self._check_tau(tau) in self._rfactors
         fac = self.r_factor(tau)
         data = self._data_matrix(maps)
-        y2 = fac.project(data) ** 2
+        y2 = fac.squared_projections(data)
         explicit = r_grid is not None
+        grid = None
         if explicit:
             grid = np.asarray(r_grid, dtype=float)
             if grid.ndim != 1 or grid.size < 3 or not np.all(np.isfinite(grid)) or np.any(np.diff(grid) <= 0):
@@ -327,28 +366,55 @@ class PixelLikelihood:
                 raise FgbiasError(f"r={grid[0]:g} makes S + N not positive definite: the r grid must start "
                                   f"above {fac.r_min:.4g}")
         t1 = time.perf_counter()
-        curves = []
+        grids, lnls, quads = [], [], []
         for col in range(y2.shape[1]):
             yc = y2[:, col:col + 1]
-            if explicit:
-                values = grid
-            else:
-                values = self._auto_r_grid(fac, yc, int(points))
+            values = grid if explicit else self._auto_r_grid(fac, yc, int(points))
             lnl, quad = fac.lnl(values, yc)
-            exact = _RExact(fac, yc)
-            curve = LikelihoodCurve("r", values, lnl[0], quad[0], self.n, {"tau": fac.tau}, prior_min=0.0,
+            grids.append(values)
+            lnls.append(lnl[0])
+            quads.append(quad[0])
+        residual = None
+        if fac.method == "low-rank":
+            residual = self._r_residual(fac, data, grids, lnls)
+        curves = []
+        for col in range(y2.shape[1]):
+            values, lnl, quad = grids[col], lnls[col], quads[col]
+            exact = fac.exact_fn(y2[:, col:col + 1])
+            if residual is not None:
+                res, resq = residual
+                exact = lowrank.CorrectedExact(exact, res, col)
+                lnl = lnl + res(values)[col]
+                quad = quad + resq(values)[col]
+            curve = LikelihoodCurve("r", values, lnl, quad, self.n, {"tau": fac.tau}, prior_min=0.0,
                                     timing={}, exact=exact)
             if explicit:
                 _require_contained(curve)
             curves.append(curve)
         t_eval = time.perf_counter() - t1
         per_point = t_eval / max(1, sum(c.values.size for c in curves))
-        timing = {"setup_s": float(fac.setup_s), "setup_reused": reused,
+        timing = {"method": fac.method, **self._lowrank_info(fac), **(self._timing_nodes() if fac.method == "low-rank" else {}), "setup_s": float(fac.setup_s), "setup_reused": reused,
                   "eval_s": float(t_eval), "per_point_s": float(per_point),
                   "total_s": float(time.perf_counter() - t0)}
         for c in curves:
             c.timing.update(timing)
         return curves
+
+    def _r_residual(self, fac, data: np.ndarray, grids, lnls):
+        """Quadratic residual (ln L and quadratic form) from two dense values about the posterior."""
+        lo, hi = math.inf, -math.inf
+        for values, lnl in zip(grids, lnls):
+            pos = values >= 0
+            mean, sd = lowrank.moments(values[pos], lnl[pos])
+            lo, hi = min(lo, mean - 3 * sd), max(hi, mean + 3 * sd)
+        lo = max(lo, fac.r_min * 0.5, min(v[0] for v in grids))
+        nodes = lowrank.correction_nodes(lo, hi, fac.r0, lowrank.R_NODES)
+        exact = [self._dense_at(x, fac.tau, data) for x in nodes]
+        approx = [fac.lnl(np.array([x]), fac.squared_projections(data)) for x in nodes]
+        res = lowrank.PolynomialResidual.fit(fac.r0, nodes, np.stack([e[0] - a[0][:, 0] for e, a in zip(exact, approx)], axis=1))
+        resq = lowrank.PolynomialResidual.fit(fac.r0, nodes, np.stack([e[1] - a[1][:, 0] for e, a in zip(exact, approx)], axis=1))
+        self._last_nodes = (fac.r0, *nodes)
+        return res, resq
 
     def _auto_r_grid(self, fac: _RFactor, y2: np.ndarray, points: int) -> np.ndarray:
         r_max, base = DEFAULT_R_MAX, points
@@ -398,6 +464,24 @@ class PixelLikelihood:
         for tau in taus:
             s, t = self._spectra(float(tau))
             spectra.append((s.ee + r * t.ee, s.bb + r * t.bb))
+        info: dict = {"method": "dense"}
+        with progress_bar(taus.size, "tau likelihood", unit="tau") as bar:
+            if self.dense:
+                lnl, quad = self._dense_tau(data, taus, spectra, r, bar.update)
+            else:
+                lnl, quad, info = self._low_rank_tau(data, taus, spectra, r, bar.update)
+        total = time.perf_counter() - t0
+        timing = {**info, "setup_s": 0.0, "eval_s": float(total), "per_point_s": float(total / taus.size),
+                  "total_s": float(total)}
+        curves = [LikelihoodCurve("tau", taus, lnl[k], quad[k], self.n, {"r": r}, timing=dict(timing))
+                  for k in range(data.shape[1])]
+        if explicit:
+            for c in curves:
+                _require_contained(c)
+        return curves
+
+    def _dense_tau(self, data, taus, spectra, r, progress) -> tuple[np.ndarray, np.ndarray]:
+        """One Cholesky of ``S(tau) + N`` per tau (the exact reference)."""
         lnl = np.empty((data.shape[1], taus.size))
         quad = np.empty_like(lnl)
         for i, s in enumerate(self.geometry.covariances(spectra, self.pixwin, reuse=True)):
@@ -405,14 +489,84 @@ class PixelLikelihood:
             z = sla.solve_triangular(chol, data, lower=True, check_finite=False)
             quad[:, i] = np.sum(z * z, axis=0)
             lnl[:, i] = -0.5 * (quad[:, i] + _logdet(chol) + self.n * _LN2PI)
-        total = time.perf_counter() - t0
-        timing = {"setup_s": 0.0, "eval_s": float(total), "per_point_s": float(total / taus.size), "total_s": float(total)}
-        curves = [LikelihoodCurve("tau", taus, lnl[k], quad[k], self.n, {"r": r}, timing=dict(timing))
-                  for k in range(data.shape[1])]
-        if explicit:
-            for c in curves:
-                _require_contained(c)
-        return curves
+            progress(1)
+        return lnl, quad
+
+    # --- low-rank forms (fgbias.likelihood.lowrank) --------------------------------------------
+    def _window2(self) -> np.ndarray:
+        from fgbias.likelihood.signal import _window2
+
+        return _window2(self.nside, self.geometry.lmax, self.pixwin)
+
+    def _l_cut(self) -> int:
+        return lowrank.default_l_cut(self.n, self.geometry.lmax) if self.l_cut is None else int(self.l_cut)
+
+    def _low_rank_tau(self, data, taus, spectra, r, progress):
+        """The tau likelihood by Woodbury about ``tau_0`` plus the quadratic residual (module
+        :mod:`~fgbias.likelihood.lowrank`); dense when there are too few grid values."""
+        i0 = int(np.argmin(np.abs(taus - lowrank.TAU_FIDUCIAL)))
+        l_cut = self._l_cut()
+        if taus.size <= lowrank.TAU_NODES + 3 or l_cut >= self.geometry.lmax:
+            return (*self._dense_tau(data, taus, spectra, r, progress), {"method": "dense"})
+        ref = spectra[i0]
+        basis = lowrank.harmonic_basis(self.nside, self.pixels, l_cut)
+        high = (lowrank._truncate(ref[0], l_cut, True), lowrank._truncate(ref[1], l_cut, True))
+        fixed = self._add_noise(self.geometry.covariance(*high, self.pixwin))
+        w2 = self._window2()
+        d = [basis.variances(ee, bb, w2) for ee, bb in spectra]
+        lnl, quad = lowrank.low_rank_tau(fixed, basis, d, data, _not_pd, progress)
+        del fixed
+        # two exact (dense) values near the posterior fix the quadratic residual
+        nodes = self._tau_nodes(taus, lnl, i0)
+        exact = [self._dense_at(r, float(taus[j]), data) for j in nodes]
+        at = tuple(float(taus[j]) for j in nodes)
+        res = lowrank.PolynomialResidual.fit(float(taus[i0]), at, np.stack([e[0] - lnl[:, j] for e, j in zip(exact, nodes)], axis=1))
+        resq = lowrank.PolynomialResidual.fit(float(taus[i0]), at, np.stack([e[1] - quad[:, j] for e, j in zip(exact, nodes)], axis=1))
+        info = {"method": "low-rank", "l_cut": int(l_cut), "modes": int(basis.k), "fiducial": float(taus[i0]),
+                "exact_at": [float(taus[i0])] + [float(taus[j]) for j in nodes]}
+        return lnl + res(taus), quad + resq(taus), info
+
+    def _tau_nodes(self, taus: np.ndarray, lnl: np.ndarray, i0: int) -> tuple[int, ...]:
+        """Grid indices of the two exact nodes: about the 3-sigma range of the (pooled) posterior."""
+        lo, hi = math.inf, -math.inf
+        for row in lnl:
+            mean, sd = lowrank.moments(taus, row)
+            lo, hi = min(lo, mean - 3 * sd), max(hi, mean + 3 * sd)
+        wanted = lowrank.correction_nodes(lo, hi, float(taus[i0]), lowrank.TAU_NODES)
+        # on the grid, distinct from each other and from tau_0
+        used = {i0}
+        out = []
+        for j in (int(np.argmin(np.abs(taus - x))) for x in wanted):
+            step = 1 if j >= i0 else -1
+            while j in used or not 0 <= j < taus.size:
+                j = j + step if 0 <= j + step < taus.size else j - step
+            used.add(j)
+            out.append(j)
+        return tuple(sorted(out))
+
+    def _low_rank_rfactor(self, tau: float):
+        """The low-rank r factor at ``tau`` about ``r_0`` (no residual yet), or None."""
+        t0 = time.perf_counter()
+        l_cut = self._l_cut()
+        if l_cut >= self.geometry.lmax:
+            return None
+        scalar, tensor = self._spectra(tau)
+        r0 = lowrank.R_FIDUCIAL
+        basis = lowrank.harmonic_basis(self.nside, self.pixels, l_cut)
+        fixed = self.geometry.covariance(scalar.ee + r0 * lowrank._truncate(tensor.ee, l_cut, True),
+                                         scalar.bb + r0 * lowrank._truncate(tensor.bb, l_cut, True), self.pixwin)
+        ct = basis.variances(tensor.ee, tensor.bb, self._window2())
+        return lowrank.low_rank_r_factor(self._add_noise(fixed), basis, ct, tau, r0, 0.0, _not_pd, t0)
+
+    @staticmethod
+    def _lowrank_info(fac) -> dict:
+        if fac.method != "low-rank":
+            return {}
+        return {"l_cut": int(fac.l_cut), "modes": lowrank.mode_count(fac.l_cut), "fiducial": float(fac.r0)}
+
+    def _timing_nodes(self) -> dict:
+        nodes = getattr(self, "_last_nodes", None)
+        return {} if nodes is None else {"exact_at": [float(x) for x in nodes]}
 
     # --- r and tau ---------------------------------------------------------------------------
     def r_tau_surface(self, r_grid=None, tau_grid=None) -> LikelihoodSurface:
@@ -455,7 +609,7 @@ class PixelLikelihood:
         y = self.data[:, None]
         for i, tau in enumerate(taus):
             fac = self._make_rfactor(float(tau))
-            lnl[i] = fac.lnl(r_grid, fac.project(y) ** 2)[0][0]
+            lnl[i] = fac.lnl(r_grid, fac.squared_projections(y))[0][0]
             del fac
         total = time.perf_counter() - t0
         surf = LikelihoodSurface(r_grid, taus, lnl, self.n,

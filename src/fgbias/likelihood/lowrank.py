@@ -1,0 +1,505 @@
+"""Low-rank (Woodbury) r and tau likelihoods: one Cholesky per map, small problems per point.
+
+What changes with r and tau lives at low multipoles: the reionization bump (``l < 30``) for
+tau, with ``A_s e^{-2 tau}`` fixed, and the tensor spectrum for r.  Split the signal at a
+multipole ``l_cut``::
+
+    S(theta) = S_low(theta) + S_high(theta)         (l <= l_cut  |  l_cut < l <= lmax)
+
+``S_low`` is exactly low rank: with ``y_j`` the Q/U maps (at the unmasked pixels) of a unit
+real or imaginary E or B coefficient of degree ``l_j <= l_cut`` (``healpy.alm2map_spin``, the
+simulator's transform; :func:`harmonic_basis`) and ``d_j = C_{l_j} w_{l_j}^2 v_j`` (``w`` the
+pixel window, ``v_j`` = 1 for ``m = 0`` and 1/2 for each part of ``m > 0``)::
+
+    S_low = Y diag(d) Y^T,     Y = [y_1 .. y_k],   k = 2 ((l_cut + 1)^2 - 4).
+
+The high part is held at a fiducial value ``theta_0`` inside the fixed matrix
+``F = N + S_high(theta_0) [+ the theta-independent low part]``, factorized once,
+``F = L L^T``.  With ``W = L^-1 Y`` and ``z = L^-1 m`` (triangular solves), ``G = W^T W``,
+``h = W^T z`` and ``u = D^{1/2} h``, the Woodbury identity and the matrix determinant lemma
+give, for ``D = diag(d) >= 0``::
+
+    ln det(F + Y D Y^T)        = ln det F + ln det M,        M = I + D^{1/2} G D^{1/2}
+    m^T (F + Y D Y^T)^-1 m     = z^T z - u^T M^-1 u
+
+(``M`` is symmetric positive definite for any ``d >= 0``; one k x k Cholesky per point).
+
+tau at fixed r.  ``F = N + S_high(tau_0, r)`` (scalar + r tensor above ``l_cut``), the low part
+carries the whole low-l spectrum ``C_l(tau) = C_l^scalar(tau) + r C_l^tensor(tau)`` (>= 0).
+
+r at fixed tau.  ``F = N + S_scalar(tau) + r_0 S_tensor,high(tau)`` and the low part is
+``r Y C_t Y^T``.  With ``U = W C_t^{1/2}`` and the k x k eigendecomposition
+``U^T U = Q diag(mu) Q^T``, ``g = Q^T U^T z``::
+
+    ln L(r) = -1/2 [z^T z - sum_i r g_i^2 / (1 + r mu_i) + sum_i ln(1 + r mu_i) + ln det F + n ln 2 pi]
+
+O(k) per r, for ``1 + r mu_max > 0``.
+
+Truncation and its criterion.  Above ``l_cut`` the dependence on the parameter is dropped:
+the likelihood is exact at ``theta_0`` and, in the isotropic (full-sky, ``f_sky``-scaled)
+approximation, the error ``Delta ln L`` of a map drawn from the model has zero mean to first
+order and standard deviation::
+
+    sigma_Delta(theta)^2 = 1/2 sum_{l > l_cut} f_sky (2l+1) sum_{X=E,B} [dC_l^X(theta) w_l^2 / (C_l^X w_l^2 + N_l)]^2
+
+with ``dC_l = C_l(theta) - C_l(theta_0)`` and ``N_l = Omega_pix / mean(1 / sigma_pix^2)`` the
+inverse-variance white-noise level of ``N``.  :func:`choose_l_cut` takes the smallest
+``l_cut`` with ``3 sigma_Delta <= tolerance`` (default :data:`DLNL_TOLERANCE` = 0.01) over
+the whole parameter range asked for (all 35 tau of the shipped grid; for r, the range below),
+and reports ``l_cut = lmax`` (no truncation) when none is smaller.  Where ``k`` would exceed
+``n / 2`` the low-rank path is no faster than the dense one and the caller uses the dense
+(exact) path instead (:data:`MAX_RANK_FRACTION`).  The tests compare with the dense path.
+
+For r the tensor spectrum carries information at every multipole (``C_l^t w_l^2 / N_l`` is
+still ~0.03 at ``l = 4 Nside`` for Planck-like noise), so the criterion, evaluated for
+``|r - r_0| <= R_RANGE``, typically asks for ``l_cut = lmax`` and the exact dense path is
+used; the low-rank r path pays off only for noisier maps.
+
+Numerics: Cholesky, triangular solves and symmetric eigendecompositions only, no explicit
+inverse.  All quantities in uK_CMB (maps) and uK_CMB^2 (covariances, spectra).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg as sla
+
+from fgbias.errors import FgbiasError
+
+__all__ = [
+    "DLNL_TOLERANCE",
+    "HarmonicBasis",
+    "LowRankRFactor",
+    "choose_l_cut",
+    "harmonic_basis",
+    "low_rank_tau",
+    "mode_count",
+    "truncation_sigma",
+]
+
+#: Allowed |Delta ln L| of the truncation (the issue's acceptance bound); the criterion asks
+#: for 3 sigma of the estimated error below it.
+DLNL_TOLERANCE = 0.01
+#: The low-rank path is used only when k <= MAX_RANK_FRACTION * n (else dense is as fast).
+MAX_RANK_FRACTION = 0.5
+#: Half-width of the r range over which the r truncation criterion is evaluated.
+R_RANGE = 0.5
+#: Fiducial tau (the value nearest it on the grid) and r at which the dropped part is held.
+TAU_FIDUCIAL = 0.1
+R_FIDUCIAL = 0.0
+#: Smallest l_cut considered (the reionization bump must always be in the low part).
+MIN_L_CUT = 10
+#: Exact (dense) values that fix the residual polynomial: degree = count (plus the fiducial).
+R_NODES = 2
+TAU_NODES = 3
+#: l_cut by cost: the largest with k <= RANK_BUDGET * n (see :func:`default_l_cut`).
+RANK_BUDGET = 0.25
+#: Harmonic bases kept in memory.
+_CACHE_SIZE = 2
+#: r values evaluated together (bounds the (chunk, k) temporaries).
+_R_CHUNK = 256
+_LN2PI = math.log(2.0 * math.pi)
+
+
+def mode_count(l_cut: int) -> int:
+    """Number of real E and B modes with ``2 <= l <= l_cut``: ``2 ((l_cut + 1)^2 - 4)``."""
+    return 2 * ((int(l_cut) + 1) ** 2 - 4)
+
+
+@dataclass(frozen=True, eq=False)
+class HarmonicBasis:
+    """Q/U maps of the unit E and B coefficients with ``l <= l_cut`` at a pixel set.
+
+    Attributes
+    ----------
+    nside, l_cut : int
+    y : ndarray, shape (n, k)
+        Column ``j``: ``[Q(pixels), U(pixels)]`` of one unit real or imaginary coefficient.
+    ell : ndarray of int, shape (k,)
+    b_mode : ndarray of bool, shape (k,)
+        True for B coefficients.
+    weight : ndarray, shape (k,)
+        Variance weight: 1 for ``m = 0``, 1/2 for each of the two parts of ``m > 0``.
+    """
+
+    nside: int
+    l_cut: int
+    y: np.ndarray
+    ell: np.ndarray
+    b_mode: np.ndarray
+    weight: np.ndarray
+
+    @property
+    def k(self) -> int:
+        return self.ell.size
+
+    def variances(self, cl_ee: np.ndarray, cl_bb: np.ndarray, window2: np.ndarray) -> np.ndarray:
+        """``d_j = C_{l_j} w_{l_j}^2 v_j`` (uK_CMB^2) for spectra on ``l = 0..>= l_cut``."""
+        cl = np.where(self.b_mode, np.asarray(cl_bb)[self.ell], np.asarray(cl_ee)[self.ell])
+        return cl * window2[self.ell] * self.weight
+
+
+_CACHE: OrderedDict[tuple, HarmonicBasis] = OrderedDict()
+
+
+def harmonic_basis(nside: int, pixels: np.ndarray, l_cut: int) -> HarmonicBasis:
+    """The (cached) :class:`HarmonicBasis` of ``(nside, pixels, l_cut)``.
+
+    One ``healpy.alm2map_spin`` per coefficient (about 0.1 ms each at Nside 16), computed
+    once per pixel geometry and shared by every map with the same mask.
+    """
+    import healpy as hp
+
+    pix = np.asarray(pixels, dtype=np.int64)
+    key = (int(nside), int(l_cut), pix.size, hashlib.sha1(pix.tobytes()).hexdigest())
+    got = _CACHE.get(key)
+    if got is not None:
+        _CACHE.move_to_end(key)
+        return got
+    ell_all, m_all = hp.Alm.getlm(l_cut)
+    zero = np.zeros(ell_all.size, dtype=np.complex128)
+    cols, ells, bmode, weight = [], [], [], []
+    for b in (False, True):
+        for idx in np.flatnonzero(ell_all >= 2):
+            for part in (1.0, 1j):
+                if m_all[idx] == 0 and part == 1j:
+                    continue  # a_l0 is real
+                alm = zero.copy()
+                alm[idx] = part
+                e, bb = (zero, alm) if b else (alm, zero)
+                q, u = hp.alm2map_spin([e, bb], int(nside), 2, int(l_cut))
+                cols.append(np.concatenate([q[pix], u[pix]]))
+                ells.append(ell_all[idx])
+                bmode.append(b)
+                weight.append(1.0 if m_all[idx] == 0 else 0.5)
+    y = np.ascontiguousarray(np.array(cols).T)
+    basis = HarmonicBasis(int(nside), int(l_cut), y, np.array(ells), np.array(bmode), np.array(weight))
+    for arr in (basis.y, basis.ell, basis.b_mode, basis.weight):
+        arr.setflags(write=False)
+    _CACHE[key] = basis
+    while len(_CACHE) > _CACHE_SIZE:
+        _CACHE.popitem(last=False)
+    return basis
+
+
+def clear_basis_cache() -> None:
+    """Forget the cached harmonic bases."""
+    _CACHE.clear()
+
+
+# --- truncation criterion ---------------------------------------------------------------------
+def white_noise_level(noise_diag: np.ndarray, nside: int) -> float:
+    """``N_l = Omega_pix / mean(1 / sigma^2)`` (uK_CMB^2 sr): the inverse-variance white level."""
+    inv = 1.0 / np.maximum(np.asarray(noise_diag, dtype=float), 1e-300)
+    return float(4.0 * math.pi / (12 * nside**2) / np.mean(inv))
+
+
+def truncation_sigma(
+    l_cut: int,
+    reference: tuple[np.ndarray, np.ndarray],
+    changes: list[tuple[np.ndarray, np.ndarray]],
+    window2: np.ndarray,
+    noise_l: float,
+    fsky: float,
+    lmax: int,
+) -> float:
+    """Largest estimated standard deviation of ``Delta ln L`` from dropping ``changes`` above ``l_cut``.
+
+    Parameters
+    ----------
+    l_cut : int
+    reference : (cl_ee, cl_bb)
+        Spectra at the fiducial point (uK_CMB^2), ``l = 0..>= lmax``.
+    changes : list of (dcl_ee, dcl_bb)
+        ``C_l(theta) - C_l(theta_0)`` at each parameter value of the range.
+    window2 : ndarray
+        Squared pixel window on ``l = 0..lmax``.
+    noise_l : float
+        White noise level ``N_l`` (uK_CMB^2 sr).
+    fsky : float
+        Unmasked fraction of the sky.
+    lmax : int
+        Band limit of ``S``.
+
+    Returns
+    -------
+    float
+        ``max_theta sigma_Delta(theta)`` (see the module docstring); 0 when ``l_cut >= lmax``.
+    """
+    ell = np.arange(l_cut + 1, lmax + 1)
+    if ell.size == 0:
+        return 0.0
+    w2 = window2[ell]
+    modes = fsky * (2 * ell + 1)
+    worst = 0.0
+    for dee, dbb in changes:
+        x = 0.0
+        for ref, d in ((reference[0], dee), (reference[1], dbb)):
+            x += float(np.sum(modes * (d[ell] * w2 / (ref[ell] * w2 + noise_l)) ** 2))
+        worst = max(worst, math.sqrt(0.5 * x))
+    return worst
+
+
+def choose_l_cut(sigma_of: Callable[[int], float], lmax: int, tolerance: float = DLNL_TOLERANCE) -> tuple[int, float]:
+    """Smallest ``l_cut`` in ``MIN_L_CUT..lmax`` with ``3 sigma_of(l_cut) <= tolerance``.
+
+    ``sigma_of`` decreases with ``l_cut`` (fewer multipoles dropped); returns ``(l_cut, sigma)``.
+    """
+    for l_cut in range(min(MIN_L_CUT, lmax), lmax + 1):
+        s = sigma_of(l_cut)
+        if 3.0 * s <= tolerance:
+            return l_cut, s
+    return lmax, 0.0  # pragma: no cover - sigma_of(lmax) is 0
+
+
+def default_l_cut(n: int, lmax: int, budget: float = RANK_BUDGET) -> int:
+    """Largest ``l_cut < lmax`` with ``mode_count(l_cut) <= budget n`` (at least ``MIN_L_CUT``)."""
+    l_cut = MIN_L_CUT
+    while l_cut + 1 < lmax and mode_count(l_cut + 1) <= budget * n:
+        l_cut += 1
+    return min(l_cut, lmax)
+
+
+def _truncate(cl: np.ndarray, l_cut: int, high: bool) -> np.ndarray:
+    """``cl`` with the multipoles ``<= l_cut`` (``high=True``) or ``> l_cut`` zeroed."""
+    out = np.array(cl, dtype=float, copy=True)
+    if high:
+        out[: l_cut + 1] = 0.0
+    else:
+        out[l_cut + 1:] = 0.0
+    return out
+
+
+def _cholesky(a: np.ndarray, what: str, not_pd: Callable[[str, int], FgbiasError]) -> np.ndarray:
+    try:
+        return sla.cholesky(a, lower=True, overwrite_a=True, check_finite=False)
+    except np.linalg.LinAlgError:
+        raise not_pd(what, a.shape[0]) from None
+
+
+def _logdet(chol: np.ndarray) -> float:
+    return 2.0 * float(np.sum(np.log(np.diag(chol))))
+
+
+# --- tau --------------------------------------------------------------------------------------
+def low_rank_tau(
+    fixed: np.ndarray,
+    basis: HarmonicBasis,
+    low_variances: list[np.ndarray],
+    data: np.ndarray,
+    not_pd: Callable[[str, int], FgbiasError],
+    progress: Callable[[int], None] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``ln L`` and ``m^T (S + N)^-1 m`` for ``S + N = fixed + Y diag(d_i) Y^T``, each ``d_i``.
+
+    Parameters
+    ----------
+    fixed : ndarray (n, n)
+        ``F`` (uK_CMB^2), overwritten by its Cholesky factor.
+    basis : HarmonicBasis
+        ``Y`` (n, k).
+    low_variances : list of ndarray (k,)
+        ``d`` (>= 0, uK_CMB^2) for each parameter value.
+    data : ndarray (n, n_maps)
+        Maps (uK_CMB).
+    not_pd : callable
+        Builds the error raised if ``F`` is not positive definite.
+    progress : callable, optional
+        Called with 1 after each parameter value.
+
+    Returns
+    -------
+    lnl, quad : ndarray (n_maps, n_values)
+    """
+    n = fixed.shape[0]
+    chol = _cholesky(fixed, "fixed part of the low-rank tau likelihood", not_pd)
+    logdet_f = _logdet(chol)
+    w = sla.solve_triangular(chol, basis.y, lower=True, check_finite=False)
+    z = sla.solve_triangular(chol, data, lower=True, check_finite=False)
+    del chol
+    gram = w.T @ w
+    h = w.T @ z
+    zz = np.sum(z * z, axis=0)
+    del w, z
+    lnl = np.empty((data.shape[1], len(low_variances)))
+    quad = np.empty_like(lnl)
+    k = gram.shape[0]
+    for i, d in enumerate(low_variances):
+        if np.any(d < 0):
+            raise FgbiasError("the low-multipole spectrum must be non-negative")
+        s = np.sqrt(d)
+        m = gram * s[:, None] * s[None, :]
+        m[np.diag_indices(k)] += 1.0
+        try:
+            r = sla.cholesky(m, lower=True, overwrite_a=True, check_finite=False)
+        except np.linalg.LinAlgError:  # pragma: no cover - I + PSD is positive definite
+            raise not_pd("low-rank capacitance matrix", k) from None
+        v = sla.solve_triangular(r, s[:, None] * h, lower=True, check_finite=False)
+        quad[:, i] = zz - np.sum(v * v, axis=0)
+        lnl[:, i] = -0.5 * (quad[:, i] + logdet_f + _logdet(r) + n * _LN2PI)
+        if progress is not None:
+            progress(1)
+    return lnl, quad
+
+
+# --- r ----------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class LowRankRFactor:
+    """The O(k) r likelihood at one tau: ``ln det F``, eigenvalues ``mu`` and the projector.
+
+    ``squared_projections(data)`` returns, per map, the column ``[z^T z, g_1^2 .. g_k^2]`` that
+    :meth:`lnl` needs (see the module docstring).
+    """
+
+    tau: float
+    n: int
+    chol: np.ndarray  # L, F = L L^T
+    proj: np.ndarray  # (k, n): Q^T U^T L^-1 applied as proj @ z after the triangular solve
+    mu: np.ndarray  # eigenvalues of U^T U, increasing
+    logdet_f: float
+    l_cut: int
+    r0: float
+    sigma_estimate: float
+    setup_s: float
+    method: str = "low-rank"
+
+    @property
+    def r_min(self) -> float:
+        top = float(self.mu[-1]) if self.mu.size else 0.0
+        return -math.inf if top <= 0 else -1.0 / top
+
+    def squared_projections(self, data: np.ndarray) -> np.ndarray:
+        """Columns ``[z^T z, g_1^2 .. g_k^2]`` for data columns (n, n_maps)."""
+        z = sla.solve_triangular(self.chol, data, lower=True, check_finite=False)
+        g = self.proj @ z
+        return np.vstack([np.sum(z * z, axis=0)[None, :], g * g])
+
+    def lnl(self, r: np.ndarray, y2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """ln L and the quadratic form, shape (n_maps, r.size), for ``squared_projections`` columns ``y2``."""
+        r = np.atleast_1d(np.asarray(r, dtype=float))
+        zz, g2 = y2[0], y2[1:]
+        mu = self.mu
+        quad = np.empty((y2.shape[1], r.size))
+        logdet = np.empty(r.size)
+        ok = 1.0 + r * (mu[-1] if mu.size else 0.0) > 0
+        for a in range(0, r.size, _R_CHUNK):
+            rc = np.where(ok[a:a + _R_CHUNK], r[a:a + _R_CHUNK], 0.0)
+            one = 1.0 + rc[:, None] * mu[None, :]
+            quad[:, a:a + _R_CHUNK] = (zz[:, None] - ((rc[:, None] / one) @ g2).T)
+            logdet[a:a + _R_CHUNK] = np.sum(np.log(one), axis=1)
+        lnl = -0.5 * (quad + (logdet + self.logdet_f)[None, :] + self.n * _LN2PI)
+        lnl = np.where(ok[None, :], lnl, -np.inf)
+        quad = np.where(ok[None, :], quad, np.nan)
+        return lnl, quad
+
+    def exact_fn(self, y2: np.ndarray) -> _LowRankRExact:
+        return _LowRankRExact(self, y2)
+
+
+class _LowRankRExact:
+    """ln L(r) of one map, O(k) per r (picklable; holds no n x n matrix)."""
+
+    def __init__(self, fac: LowRankRFactor, y2: np.ndarray) -> None:
+        self.fac = LowRankRFactor(fac.tau, fac.n, np.empty((0, 0)), np.empty((0, 0)), fac.mu, fac.logdet_f,
+                                  fac.l_cut, fac.r0, fac.sigma_estimate, fac.setup_s)
+        self.y2 = y2
+
+    def __call__(self, r: np.ndarray) -> np.ndarray:
+        return self.fac.lnl(r, self.y2)[0][0]
+
+
+def low_rank_r_factor(
+    fixed: np.ndarray,
+    basis: HarmonicBasis,
+    tensor_variances: np.ndarray,
+    tau: float,
+    r0: float,
+    sigma_estimate: float,
+    not_pd: Callable[[str, int], FgbiasError],
+    t0: float | None = None,
+) -> LowRankRFactor:
+    """Factorize ``F`` (overwritten) and diagonalize the low-rank tensor part ``Y diag(c_t) Y^T``."""
+    t0 = time.perf_counter() if t0 is None else t0
+    n = fixed.shape[0]
+    chol = _cholesky(fixed, f"fixed part of the low-rank r likelihood, tau={tau:g}", not_pd)
+    u = sla.solve_triangular(chol, basis.y, lower=True, check_finite=False)
+    u *= np.sqrt(tensor_variances)[None, :]
+    mu, q = sla.eigh(u.T @ u, check_finite=False)
+    mu = np.maximum(mu, 0.0)  # round-off below 0 of a Gram matrix
+    proj = np.ascontiguousarray(q.T @ u.T)
+    return LowRankRFactor(float(tau), n, chol, proj, mu, _logdet(chol), basis.l_cut, float(r0),
+                          float(sigma_estimate), time.perf_counter() - t0)
+
+
+# --- residual correction ----------------------------------------------------------------------
+def moments(values: np.ndarray, lnl: np.ndarray) -> tuple[float, float]:
+    """Mean and standard deviation of ``exp(lnl)`` on the grid ``values`` (trapezoid rule)."""
+    from scipy.integrate import trapezoid
+
+    v = np.asarray(values, dtype=float)
+    f = np.where(np.isfinite(lnl), lnl, -np.inf)
+    w = np.exp(f - np.max(f))
+    norm = trapezoid(w, v)
+    mean = float(trapezoid(w * v, v) / norm)
+    var = float(trapezoid(w * (v - mean) ** 2, v) / norm)
+    return mean, math.sqrt(max(var, 0.0))
+
+
+def correction_nodes(lo: float, hi: float, x0: float, count: int) -> tuple[float, ...]:
+    """``count`` nodes for the residual polynomial, which is exact (zero) at ``x0`` for free.
+
+    Chebyshev points of ``[lo, hi]`` (the posterior's 3-sigma range): of degree ``count + 1``
+    less the one nearest ``x0`` when ``x0`` lies in the range, else of degree ``count``.
+    """
+    def cheb(k: int) -> np.ndarray:
+        return 0.5 * (lo + hi) - 0.5 * (hi - lo) * np.cos((2 * np.arange(k) + 1) * np.pi / (2 * k))
+
+    if lo <= x0 <= hi:
+        pts = cheb(count + 1)
+        pts = np.delete(pts, int(np.argmin(np.abs(pts - x0))))
+    else:
+        pts = cheb(count)
+    return tuple(float(x) for x in np.sort(pts))
+
+
+@dataclass(frozen=True)
+class PolynomialResidual:
+    """``R(x) = sum_{p=1..P} c_p (x - x0)^p``, one row of ``c`` per map: zero at ``x0``, exact at P nodes."""
+
+    x0: float
+    coef: np.ndarray  # (n_maps, P)
+
+    @classmethod
+    def fit(cls, x0: float, nodes: tuple[float, ...], residuals: np.ndarray) -> PolynomialResidual:
+        """``residuals`` (n_maps, P): exact minus low-rank value at the ``P`` distinct ``nodes``."""
+        d = np.asarray(nodes, dtype=float) - x0
+        vand = d[:, None] ** np.arange(1, d.size + 1)[None, :]  # (P nodes, P powers)
+        coef = np.linalg.solve(vand, np.asarray(residuals, dtype=float).T).T  # a P x P solve, P <= 3
+        return cls(float(x0), coef)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """Shape (n_maps, x.size)."""
+        d = np.atleast_1d(np.asarray(x, dtype=float)) - self.x0
+        powers = d[None, :] ** np.arange(1, self.coef.shape[1] + 1)[:, None]  # (P, x.size)
+        return self.coef @ powers
+
+    def row(self, col: int) -> PolynomialResidual:
+        return PolynomialResidual(self.x0, self.coef[col:col + 1])
+
+
+class CorrectedExact:
+    """ln L(x) of one map: the low-rank form plus its residual polynomial (picklable)."""
+
+    def __init__(self, base: Callable[[np.ndarray], np.ndarray], residual: PolynomialResidual, col: int) -> None:
+        self.base = base
+        self.residual = residual.row(col)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        return self.base(x) + self.residual(x)[0]
