@@ -24,9 +24,7 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
-import healpy as hp
 import numpy as np
-from astropy.io import fits
 
 from fgbias import __version__
 from fgbias.errors import MapError
@@ -46,6 +44,7 @@ def check_nside(nside: int, lo: int = 1, hi: int = 8192) -> int:
 
 def nside_of_length(npix: int, what: str = "map") -> int:
     """Nside of a map of ``npix`` pixels, or MapError naming the wrong length."""
+    import healpy as hp
     if npix <= 0 or not hp.isnpixok(npix):
         raise MapError(f"{what} has {npix} pixels, which is not 12 Nside^2 for any Nside")
     return hp.npix2nside(npix)
@@ -67,6 +66,7 @@ def write_map(
     extra: dict | None = None,
 ) -> None:
     """Write ``maps`` (shape (n_fields, npix), RING) to a HEALPix FITS file stating its unit."""
+    import healpy as hp
     maps = np.atleast_2d(np.asarray(maps, dtype=np.float64))
     if unit not in PARAMETER_UNITS:
         parse_unit(unit)  # refuse to write a sky-brightness unit we could not read back
@@ -139,6 +139,8 @@ def read_map(
     nside : int, optional
         Downgrade to this Nside by sub-pixel averaging; upgrading is refused.
     """
+    import healpy as hp
+    from astropy.io import fits
     what = what or str(path)
     p = Path(path)
     if not p.is_file():

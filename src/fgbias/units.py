@@ -34,14 +34,19 @@ import re
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import constants as _c
+
+# SI defining constants (exact since 2019; the values scipy.constants has), written out so
+# that importing the units does not import scipy (command start-up time).
+_H = 6.62607015e-34  # Planck constant [J s]
+_K = 1.380649e-23  # Boltzmann constant [J/K]
+_C = 299792458.0  # speed of light [m/s]
 
 from fgbias.errors import MapError
 
 #: CMB monopole temperature [K] (Fixsen 2009).
 T_CMB = 2.7255
 #: h / k_B in K / GHz.
-H_OVER_K_GHZ = _c.h / _c.k * 1e9
+H_OVER_K_GHZ = _H / _K * 1e9
 #: 1 Jy in SI units.
 JANSKY = 1e-26
 
@@ -84,7 +89,7 @@ def rj_to_cmb(nu_ghz):
 def rj_to_mjysr(nu_ghz):
     """Factor converting K_RJ to MJy/sr at ``nu_ghz``: ``I = 2 k nu^2 T / c^2``."""
     nu = np.asarray(nu_ghz, dtype=float) * 1e9
-    return 2.0 * _c.k * nu**2 / _c.c**2 / JANSKY / 1e6
+    return 2.0 * _K * nu**2 / _C**2 / JANSKY / 1e6
 
 
 @dataclass(frozen=True)

@@ -2,27 +2,36 @@
 
 * :mod:`fgbias.likelihood.signal` -- pixel-space signal covariance ``S(C_l^EE, C_l^BB)``;
 * :mod:`fgbias.likelihood.pixlike` -- :class:`PixelLikelihood` (r and tau curves, 2-D surface);
+* :mod:`fgbias.likelihood.lowrank` -- the low-rank (Woodbury) r and tau forms it uses by default;
 * :mod:`fgbias.likelihood.summary` -- :class:`LikelihoodCurve` summaries and :func:`bias_sigma`;
 * :mod:`fgbias.likelihood.cli` -- ``fgbias likelihood``; :mod:`fgbias.likelihood.bench` -- timings.
 """
 
-from fgbias.likelihood.pixlike import PixelLikelihood, default_r_grid
-from fgbias.likelihood.signal import (
-    SignalGeometry,
-    signal_covariance,
-    signal_covariance_harmonic,
-    signal_geometry,
-)
-from fgbias.likelihood.summary import LikelihoodCurve, LikelihoodSurface, bias_sigma
 
-__all__ = [
-    "LikelihoodCurve",
-    "LikelihoodSurface",
-    "PixelLikelihood",
-    "SignalGeometry",
-    "bias_sigma",
-    "default_r_grid",
-    "signal_covariance",
-    "signal_covariance_harmonic",
-    "signal_geometry",
-]
+# Names are imported on first use (PEP 562): registering ``fgbias likelihood`` must not import
+# healpy and scipy for every command.
+_LAZY = {
+    "PixelLikelihood": "fgbias.likelihood.pixlike",
+    "default_r_grid": "fgbias.likelihood.pixlike",
+    "SignalGeometry": "fgbias.likelihood.signal",
+    "signal_covariance": "fgbias.likelihood.signal",
+    "signal_covariance_harmonic": "fgbias.likelihood.signal",
+    "signal_geometry": "fgbias.likelihood.signal",
+    "LikelihoodCurve": "fgbias.likelihood.summary",
+    "LikelihoodSurface": "fgbias.likelihood.summary",
+    "bias_sigma": "fgbias.likelihood.summary",
+}
+
+__all__ = sorted(_LAZY)
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

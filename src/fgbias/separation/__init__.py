@@ -20,8 +20,29 @@ and files), :mod:`~fgbias.separation.cli` (``fgbias separate``),
 (per-pixel test skies).
 """
 
-from fgbias.separation.exact import DEFAULT_GRIDS, GridSettings
-from fgbias.separation.pipeline import SAMPLERS, separate
-from fgbias.separation.result import Samples, SeparationResult, write_separation
+
+# Names are imported on first use (PEP 562), so that ``fgbias --help`` and the command-line
+# registration do not pay for healpy and scipy.
+_LAZY = {
+    "DEFAULT_GRIDS": "fgbias.separation.exact",
+    "GridSettings": "fgbias.separation.exact",
+    "SAMPLERS": "fgbias.separation.pipeline",
+    "separate": "fgbias.separation.pipeline",
+    "Samples": "fgbias.separation.result",
+    "SeparationResult": "fgbias.separation.result",
+    "write_separation": "fgbias.separation.result",
+}
 
 __all__ = ["separate", "write_separation", "SeparationResult", "Samples", "GridSettings", "DEFAULT_GRIDS", "SAMPLERS"]
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
