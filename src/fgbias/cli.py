@@ -123,8 +123,8 @@ def main(argv: list[str] | None = None) -> int:
     from fgbias.threads import configure_threads
 
     io.COMMAND_LINE = ["fgbias", *(sys.argv[1:] if argv is None else argv)]
-    configure_threads()
     try:
+        configure_threads()  # FGBIAS_THREADS (fgbias.threads); a bad value is a user error
         app(args=argv, standalone_mode=False)
     except FgbiasError as exc:
         typer.echo(f"fgbias: error: {exc}", err=True)

@@ -1,4 +1,4 @@
-"""PixelLikelihood: fast paths against brute-force Cholesky, numerics and input checks."""
+"""PixelLikelihood: the dense exact paths against brute-force Cholesky, numerics and input checks."""
 
 from __future__ import annotations
 
@@ -22,7 +22,9 @@ SIGMA = 0.1  # uK per Q/U pixel
 def setup():
     mask = p06like_mask(NSIDE)
     maps = white_noise_ensemble(NSIDE, 0.1, SIGMA, 3, seed=7)
-    lik = PixelLikelihood(maps[0], diagonal_cov(NSIDE, SIGMA), mask)
+    # the dense forms, exact to round-off (the low-rank default is tested against them in
+    # test_lowrank.py)
+    lik = PixelLikelihood(maps[0], diagonal_cov(NSIDE, SIGMA), mask, dense=True)
     return lik, maps, mask
 
 
@@ -87,7 +89,7 @@ def test_r_grid_is_extended_until_the_posterior_is_contained():
 def test_r_curves_share_the_factorization(setup):
     lik, maps, _ = setup
     many = lik.r_curves(maps[1:], tau=0.1)
-    one = PixelLikelihood(maps[2], diagonal_cov(NSIDE, SIGMA), p06like_mask(NSIDE)).r_curve(many[1].values)
+    one = PixelLikelihood(maps[2], diagonal_cov(NSIDE, SIGMA), p06like_mask(NSIDE), dense=True).r_curve(many[1].values)
     assert np.allclose(many[1].lnl, one.lnl, rtol=0, atol=1e-8)
     assert many[0].timing["setup_reused"]
 

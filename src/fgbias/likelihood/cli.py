@@ -67,8 +67,13 @@ def run_likelihood(
     regularization: float = 0.0,
     mask: Path | None = None,
     overwrite: bool = False,
+    dense: bool = False,
 ) -> dict:
-    """The work behind ``fgbias likelihood``; returns the summary written to ``*_summary.json``."""
+    """The work behind ``fgbias likelihood``; returns the summary written to ``*_summary.json``.
+
+    ``dense=True`` (``--exact-dense``) uses the dense exact forms instead of the low-rank ones
+    (:mod:`fgbias.likelihood.lowrank`), the reference they are tested against.
+    """
     from fgbias.atomic import atomic_directory
     from fgbias.io import provenance, write_json
     from fgbias.likelihood.pixlike import PixelLikelihood, default_r_grid
@@ -86,11 +91,12 @@ def run_likelihood(
     r_grid = None if r_max is None else default_r_grid(r_max, points)
 
     cmb, cov, mk, mpath = _read_inputs(Path(sepdir), mask)
-    lik = PixelLikelihood(cmb, cov, mk, regularization=regularization)
+    lik = PixelLikelihood(cmb, cov, mk, regularization=regularization, dense=dense)
     tag = param.replace(",", "_")
     inputs = {"sepdir": str(Path(sepdir).resolve()), "mask": str(Path(mpath).resolve()),
               "covariance_kind": cov.kind, "n_pixels": int(lik.pixels.size), "n": int(lik.n),
-              "nside": int(lik.nside), "regularization_uK2": float(regularization)}
+              "nside": int(lik.nside), "regularization_uK2": float(regularization),
+              "exact_dense": bool(dense)}
 
     if param == "r":
         curve = lik.r_curve(r_grid, tau=tau, points=points)
@@ -138,10 +144,11 @@ def likelihood_cmd(
     regularization: Annotated[float, typer.Option("--regularization", help="white noise (uK_CMB^2) added to the covariance diagonal, only if S + N is singular")] = 0.0,
     mask: Annotated[Optional[Path], typer.Option("--mask", help="mask FITS (1 = keep) instead of SEPDIR/mask.fits")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="replace an existing output folder")] = False,
+    exact_dense: Annotated[bool, typer.Option("--exact-dense", help="dense exact forms (the reference; slow) instead of the low-rank ones")] = False,
 ) -> None:
     """Exact pixel likelihood of r and/or tau from a separation's CMB map and covariance."""
     s = run_likelihood(sepdir, param, out, tau=tau, r=r, r_max=r_max, points=points,
-                       regularization=regularization, mask=mask, overwrite=overwrite)
+                       regularization=regularization, mask=mask, overwrite=overwrite, dense=exact_dense)
     typer.echo(f"wrote {out}: " + _one_line(s))
 
 

@@ -96,9 +96,8 @@ TAU_FIDUCIAL = 0.1
 R_FIDUCIAL = 0.0
 #: Smallest l_cut considered (the reionization bump must always be in the low part).
 MIN_L_CUT = 10
-#: Exact (dense) values that fix the residual polynomial: degree = count (plus the fiducial).
-R_NODES = 2
-TAU_NODES = 3
+#: r_curves with more maps than this share one dense factor (O(n) per map and r) instead.
+MAX_MAPS = 4
 #: l_cut by cost: the largest with k <= RANK_BUDGET * n (see :func:`default_l_cut`).
 RANK_BUDGET = 0.25
 #: Harmonic bases kept in memory.
@@ -260,7 +259,13 @@ def choose_l_cut(sigma_of: Callable[[int], float], lmax: int, tolerance: float =
 
 
 def default_l_cut(n: int, lmax: int, budget: float = RANK_BUDGET) -> int:
-    """Largest ``l_cut < lmax`` with ``mode_count(l_cut) <= budget n`` (at least ``MIN_L_CUT``)."""
+    """Largest ``l_cut < lmax`` with ``mode_count(l_cut) <= budget n``.
+
+    Returns ``lmax`` (use the dense forms) when even ``MIN_L_CUT`` exceeds the budget: a small
+    problem gains nothing from the split.
+    """
+    if MIN_L_CUT >= lmax or mode_count(MIN_L_CUT) > budget * n:
+        return int(lmax)
     l_cut = MIN_L_CUT
     while l_cut + 1 < lmax and mode_count(l_cut + 1) <= budget * n:
         l_cut += 1
@@ -452,46 +457,118 @@ def moments(values: np.ndarray, lnl: np.ndarray) -> tuple[float, float]:
     return mean, math.sqrt(max(var, 0.0))
 
 
-def correction_nodes(lo: float, hi: float, x0: float, count: int) -> tuple[float, ...]:
-    """``count`` nodes for the residual polynomial, which is exact (zero) at ``x0`` for free.
+#: Where the exact values are taken, as fractions of the posterior's 3-sigma range: nested, so
+#: that each new value first checks the current polynomial and then joins it.
+NODE_FRACTIONS = (0.5, 0.0, 1.0, 0.25, 0.75, 0.125, 0.875)
+#: A check passes when the polynomial predicts the exact value within CHECK_FRACTION x tolerance.
+CHECK_FRACTION = 0.3
+#: Half-width, in posterior sigma, of the range on which the residual is fitted and checked
+#: (a little beyond the 3-sigma range the acceptance bound is stated for).
+RANGE_SIGMA = 3.5
 
-    Chebyshev points of ``[lo, hi]`` (the posterior's 3-sigma range): of degree ``count + 1``
-    less the one nearest ``x0`` when ``x0`` lies in the range, else of degree ``count``.
+
+@dataclass(frozen=True)
+class ResidualFit:
+    """The residual polynomials (ln L and quadratic form) and how they were verified."""
+
+    lnl: PolynomialResidual
+    quad: PolynomialResidual
+    nodes: tuple[float, ...]
+    check_error: float  # |predicted - exact| ln L at the last check (max over maps)
+    converged: bool
+
+
+def fit_residual(
+    x0: float,
+    lo: float,
+    hi: float,
+    exact_minus_low_rank: Callable[[float], np.ndarray],
+    tolerance: float = DLNL_TOLERANCE,
+    snap: Callable[[float], float | None] | None = None,
+) -> ResidualFit:
+    """Fit the truncation residual on ``[lo, hi]`` from exact values until it predicts the next one.
+
+    Parameters
+    ----------
+    x0 : float
+        Fiducial value, where the residual is zero (the low-rank form is exact there).  Used as
+        an anchor when it lies within half a range of ``[lo, hi]``.
+    lo, hi : float
+        The posterior's 3-sigma range.
+    exact_minus_low_rank : callable
+        ``x -> array (n_maps, 2)``: dense minus low-rank ln L and quadratic form at ``x`` (one
+        dense Cholesky per call).
+    tolerance : float
+        Allowed |Delta ln L|; a check passes at ``CHECK_FRACTION * tolerance``.
+    snap : callable, optional
+        Maps a wanted node onto an allowed one (the tau grid), or None if none is left.
+
+    Returns
+    -------
+    ResidualFit
+        ``converged`` is False when :data:`NODE_FRACTIONS` ran out before a check passed; the
+        caller then uses the dense forms.
     """
-    def cheb(k: int) -> np.ndarray:
-        return 0.5 * (lo + hi) - 0.5 * (hi - lo) * np.cos((2 * np.arange(k) + 1) * np.pi / (2 * k))
-
-    if lo <= x0 <= hi:
-        pts = cheb(count + 1)
-        pts = np.delete(pts, int(np.argmin(np.abs(pts - x0))))
-    else:
-        pts = cheb(count)
-    return tuple(float(x) for x in np.sort(pts))
+    span = max(hi - lo, 1e-12)
+    anchored = lo - 0.5 * span <= x0 <= hi + 0.5 * span
+    nodes: list[float] = []
+    values: list[np.ndarray] = []
+    fit = None
+    err = math.inf
+    for frac in NODE_FRACTIONS:
+        x = lo + frac * span
+        if snap is not None:
+            x = snap(x)
+            if x is None:
+                continue
+        if any(abs(x - y) < 1e-12 for y in nodes) or (anchored and abs(x - x0) < 1e-12):
+            continue
+        val = np.asarray(exact_minus_low_rank(x), dtype=float)  # (n_maps, 2)
+        if fit is not None:
+            err = float(np.max(np.abs(fit[0](np.array([x]))[:, 0] - val[:, 0])))
+        nodes.append(x)
+        values.append(val)
+        if len(nodes) >= 2:
+            res = np.stack(values, axis=1)  # (n_maps, P, 2)
+            fit = (PolynomialResidual.fit(x0, tuple(nodes), res[:, :, 0], anchored),
+                   PolynomialResidual.fit(x0, tuple(nodes), res[:, :, 1], anchored))
+        if err <= CHECK_FRACTION * tolerance:
+            break
+    if fit is None:  # pragma: no cover - at least two nodes exist on any grid we accept
+        raise FgbiasError("too few points to fit the low-rank residual")
+    return ResidualFit(fit[0], fit[1], tuple(nodes), err, err <= CHECK_FRACTION * tolerance)
 
 
 @dataclass(frozen=True)
 class PolynomialResidual:
-    """``R(x) = sum_{p=1..P} c_p (x - x0)^p``, one row of ``c`` per map: zero at ``x0``, exact at P nodes."""
+    """``R(x) = sum_p c_p (x - x0)^p`` with one row of ``c`` per map, exact at the nodes.
+
+    Anchored (``p = 1..P``): zero at ``x0``, where the low-rank form is exact, and exact at the
+    ``P`` nodes.  Free (``p = 0..P-1``): exact at the ``P`` nodes only (used when ``x0`` lies
+    outside the range the nodes cover, where the anchor would be an extrapolation point).
+    """
 
     x0: float
     coef: np.ndarray  # (n_maps, P)
+    first_power: int = 1
 
     @classmethod
-    def fit(cls, x0: float, nodes: tuple[float, ...], residuals: np.ndarray) -> PolynomialResidual:
+    def fit(cls, x0: float, nodes: tuple[float, ...], residuals: np.ndarray, anchored: bool = True) -> PolynomialResidual:
         """``residuals`` (n_maps, P): exact minus low-rank value at the ``P`` distinct ``nodes``."""
         d = np.asarray(nodes, dtype=float) - x0
-        vand = d[:, None] ** np.arange(1, d.size + 1)[None, :]  # (P nodes, P powers)
+        first = 1 if anchored else 0
+        vand = d[:, None] ** np.arange(first, first + d.size)[None, :]  # (P nodes, P powers)
         coef = np.linalg.solve(vand, np.asarray(residuals, dtype=float).T).T  # a P x P solve, P <= 3
-        return cls(float(x0), coef)
+        return cls(float(x0), coef, first)
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """Shape (n_maps, x.size)."""
         d = np.atleast_1d(np.asarray(x, dtype=float)) - self.x0
-        powers = d[None, :] ** np.arange(1, self.coef.shape[1] + 1)[:, None]  # (P, x.size)
-        return self.coef @ powers
+        p = np.arange(self.first_power, self.first_power + self.coef.shape[1])
+        return self.coef @ (d[None, :] ** p[:, None])
 
     def row(self, col: int) -> PolynomialResidual:
-        return PolynomialResidual(self.x0, self.coef[col:col + 1])
+        return PolynomialResidual(self.x0, self.coef[col:col + 1], self.first_power)
 
 
 class CorrectedExact:

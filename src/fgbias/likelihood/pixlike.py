@@ -301,7 +301,7 @@ class PixelLikelihood:
         if tau in self._rfactors:
             return self._rfactors[tau]
         fac = self._make_rfactor(tau)
-        self._rfactors = {tau: fac}  # keep one: each holds two n x n matrices
+        self._rfactors = {tau: fac}  # keep one: each holds n x n matrices
         return fac
 
     def _make_rfactor(self, tau: float):
@@ -353,39 +353,41 @@ class PixelLikelihood:
         if int(points) < 3:
             raise FgbiasError(f"the r grid needs at least 3 points, got {points}")
         reused = self._check_tau(tau) in self._rfactors
-        fac = self.r_factor(tau)
+        with progress_bar(2 + (0 if self.dense else 3), "r likelihood", unit="step") as bar:
+            return self._r_curves(maps, r_grid, tau, points, t0, reused, bar)
+
+    def _r_curves(self, maps, r_grid, tau, points, t0, reused, bar) -> list[LikelihoodCurve]:
         data = self._data_matrix(maps)
-        y2 = fac.squared_projections(data)
+        if data.shape[1] > lowrank.MAX_MAPS and not self.dense:
+            # many maps share one dense factor, O(n) per map and r: cheaper than checked nodes
+            fac = self._cached_dense_rfactor(tau)
+        else:
+            fac = self.r_factor(tau)
+        bar.update(1)
         explicit = r_grid is not None
         grid = None
         if explicit:
             grid = np.asarray(r_grid, dtype=float)
             if grid.ndim != 1 or grid.size < 3 or not np.all(np.isfinite(grid)) or np.any(np.diff(grid) <= 0):
                 raise FgbiasError(f"the r grid must hold >= 3 finite increasing values, got {grid.size} values")
-            if grid[0] <= fac.r_min:
-                raise FgbiasError(f"r={grid[0]:g} makes S + N not positive definite: the r grid must start "
-                                  f"above {fac.r_min:.4g}")
         t1 = time.perf_counter()
-        grids, lnls, quads = [], [], []
-        for col in range(y2.shape[1]):
-            yc = y2[:, col:col + 1]
-            values = grid if explicit else self._auto_r_grid(fac, yc, int(points))
-            lnl, quad = fac.lnl(values, yc)
-            grids.append(values)
-            lnls.append(lnl[0])
-            quads.append(quad[0])
+        y2, grids, lnls, quads = self._r_grids(fac, data, grid, int(points))
+        bar.update(1)
         residual = None
         if fac.method == "low-rank":
-            residual = self._r_residual(fac, data, grids, lnls)
+            residual = self._r_residual(fac, data, y2, grids, lnls, bar.update)
+            if not residual.converged:  # the residual is not smooth enough: exact dense forms
+                fac = self._cached_dense_rfactor(tau)
+                y2, grids, lnls, quads = self._r_grids(fac, data, grid, int(points))
+                residual = None
         curves = []
         for col in range(y2.shape[1]):
             values, lnl, quad = grids[col], lnls[col], quads[col]
             exact = fac.exact_fn(y2[:, col:col + 1])
             if residual is not None:
-                res, resq = residual
-                exact = lowrank.CorrectedExact(exact, res, col)
-                lnl = lnl + res(values)[col]
-                quad = quad + resq(values)[col]
+                exact = lowrank.CorrectedExact(exact, residual.lnl, col)
+                lnl = lnl + residual.lnl(values)[col]
+                quad = quad + residual.quad(values)[col]
             curve = LikelihoodCurve("r", values, lnl, quad, self.n, {"tau": fac.tau}, prior_min=0.0,
                                     timing={}, exact=exact)
             if explicit:
@@ -393,28 +395,56 @@ class PixelLikelihood:
             curves.append(curve)
         t_eval = time.perf_counter() - t1
         per_point = t_eval / max(1, sum(c.values.size for c in curves))
-        timing = {"method": fac.method, **self._lowrank_info(fac), **(self._timing_nodes() if fac.method == "low-rank" else {}), "setup_s": float(fac.setup_s), "setup_reused": reused,
+        info = {"method": fac.method}
+        if residual is not None:
+            info.update(l_cut=int(fac.l_cut), modes=lowrank.mode_count(fac.l_cut), fiducial=float(fac.r0),
+                        exact_at=[float(fac.r0), *residual.nodes], check_dlnl=float(residual.check_error))
+        timing = {**info, "setup_s": float(fac.setup_s), "setup_reused": reused,
                   "eval_s": float(t_eval), "per_point_s": float(per_point),
                   "total_s": float(time.perf_counter() - t0)}
         for c in curves:
             c.timing.update(timing)
         return curves
 
-    def _r_residual(self, fac, data: np.ndarray, grids, lnls):
-        """Quadratic residual (ln L and quadratic form) from two dense values about the posterior."""
+    def _cached_dense_rfactor(self, tau: float) -> _RFactor:
+        tau = self._check_tau(tau)
+        key = ("dense", tau)
+        if key not in self._rfactors:
+            self._rfactors = {key: self._dense_rfactor(tau)}  # keep one: n x n matrices
+        return self._rfactors[key]
+
+    def _r_grids(self, fac, data: np.ndarray, grid: np.ndarray | None, points: int):
+        """Squared projections, then per map the grid (given or automatic), ln L and quadratic form."""
+        if grid is not None and grid[0] <= fac.r_min:
+            raise FgbiasError(f"r={grid[0]:g} makes S + N not positive definite: the r grid must start "
+                              f"above {fac.r_min:.4g}")
+        y2 = fac.squared_projections(data)
+        grids, lnls, quads = [], [], []
+        for col in range(y2.shape[1]):
+            yc = y2[:, col:col + 1]
+            values = grid if grid is not None else self._auto_r_grid(fac, yc, points)
+            lnl, quad = fac.lnl(values, yc)
+            grids.append(values)
+            lnls.append(lnl[0])
+            quads.append(quad[0])
+        return y2, grids, lnls, quads
+
+    def _r_residual(self, fac, data: np.ndarray, y2: np.ndarray, grids, lnls, progress) -> lowrank.ResidualFit:
+        """The truncation residual of the low-rank r form, fitted and checked on dense values."""
         lo, hi = math.inf, -math.inf
         for values, lnl in zip(grids, lnls):
             pos = values >= 0
             mean, sd = lowrank.moments(values[pos], lnl[pos])
-            lo, hi = min(lo, mean - 3 * sd), max(hi, mean + 3 * sd)
-        lo = max(lo, fac.r_min * 0.5, min(v[0] for v in grids))
-        nodes = lowrank.correction_nodes(lo, hi, fac.r0, lowrank.R_NODES)
-        exact = [self._dense_at(x, fac.tau, data) for x in nodes]
-        approx = [fac.lnl(np.array([x]), fac.squared_projections(data)) for x in nodes]
-        res = lowrank.PolynomialResidual.fit(fac.r0, nodes, np.stack([e[0] - a[0][:, 0] for e, a in zip(exact, approx)], axis=1))
-        resq = lowrank.PolynomialResidual.fit(fac.r0, nodes, np.stack([e[1] - a[1][:, 0] for e, a in zip(exact, approx)], axis=1))
-        self._last_nodes = (fac.r0, *nodes)
-        return res, resq
+            lo, hi = min(lo, mean - lowrank.RANGE_SIGMA * sd), max(hi, mean + lowrank.RANGE_SIGMA * sd)
+        lo = max(lo, 0.5 * fac.r_min)  # S + N stays positive definite
+
+        def diff(x: float) -> np.ndarray:
+            e_lnl, e_quad = self._dense_at(x, fac.tau, data)
+            a_lnl, a_quad = fac.lnl(np.array([x]), y2)
+            progress(1)
+            return np.stack([e_lnl - a_lnl[:, 0], e_quad - a_quad[:, 0]], axis=1)
+
+        return lowrank.fit_residual(fac.r0, lo, hi, diff)
 
     def _auto_r_grid(self, fac: _RFactor, y2: np.ndarray, points: int) -> np.ndarray:
         r_max, base = DEFAULT_R_MAX, points
@@ -506,7 +536,7 @@ class PixelLikelihood:
         :mod:`~fgbias.likelihood.lowrank`); dense when there are too few grid values."""
         i0 = int(np.argmin(np.abs(taus - lowrank.TAU_FIDUCIAL)))
         l_cut = self._l_cut()
-        if taus.size <= lowrank.TAU_NODES + 3 or l_cut >= self.geometry.lmax:
+        if taus.size <= 8 or l_cut >= self.geometry.lmax:
             return (*self._dense_tau(data, taus, spectra, r, progress), {"method": "dense"})
         ref = spectra[i0]
         basis = lowrank.harmonic_basis(self.nside, self.pixels, l_cut)
@@ -516,33 +546,28 @@ class PixelLikelihood:
         d = [basis.variances(ee, bb, w2) for ee, bb in spectra]
         lnl, quad = lowrank.low_rank_tau(fixed, basis, d, data, _not_pd, progress)
         del fixed
-        # two exact (dense) values near the posterior fix the quadratic residual
-        nodes = self._tau_nodes(taus, lnl, i0)
-        exact = [self._dense_at(r, float(taus[j]), data) for j in nodes]
-        at = tuple(float(taus[j]) for j in nodes)
-        res = lowrank.PolynomialResidual.fit(float(taus[i0]), at, np.stack([e[0] - lnl[:, j] for e, j in zip(exact, nodes)], axis=1))
-        resq = lowrank.PolynomialResidual.fit(float(taus[i0]), at, np.stack([e[1] - quad[:, j] for e, j in zip(exact, nodes)], axis=1))
-        info = {"method": "low-rank", "l_cut": int(l_cut), "modes": int(basis.k), "fiducial": float(taus[i0]),
-                "exact_at": [float(taus[i0])] + [float(taus[j]) for j in nodes]}
-        return lnl + res(taus), quad + resq(taus), info
-
-    def _tau_nodes(self, taus: np.ndarray, lnl: np.ndarray, i0: int) -> tuple[int, ...]:
-        """Grid indices of the two exact nodes: about the 3-sigma range of the (pooled) posterior."""
+        # the truncation residual, fitted and checked on dense values about the posterior
         lo, hi = math.inf, -math.inf
         for row in lnl:
             mean, sd = lowrank.moments(taus, row)
-            lo, hi = min(lo, mean - 3 * sd), max(hi, mean + 3 * sd)
-        wanted = lowrank.correction_nodes(lo, hi, float(taus[i0]), lowrank.TAU_NODES)
-        # on the grid, distinct from each other and from tau_0
-        used = {i0}
-        out = []
-        for j in (int(np.argmin(np.abs(taus - x))) for x in wanted):
-            step = 1 if j >= i0 else -1
-            while j in used or not 0 <= j < taus.size:
-                j = j + step if 0 <= j + step < taus.size else j - step
-            used.add(j)
-            out.append(j)
-        return tuple(sorted(out))
+            lo, hi = min(lo, mean - lowrank.RANGE_SIGMA * sd), max(hi, mean + lowrank.RANGE_SIGMA * sd)
+        index = {float(t): j for j, t in enumerate(taus)}
+
+        def snap(x: float) -> float:
+            return float(taus[int(np.argmin(np.abs(taus - x)))])
+
+        def diff(x: float) -> np.ndarray:
+            j = index[x]
+            e_lnl, e_quad = self._dense_at(r, x, data)
+            progress(0)
+            return np.stack([e_lnl - lnl[:, j], e_quad - quad[:, j]], axis=1)
+
+        fit = lowrank.fit_residual(float(taus[i0]), lo, hi, diff, snap=snap)
+        if not fit.converged:  # the residual is not smooth enough: exact dense forms
+            return (*self._dense_tau(data, taus, spectra, r, progress), {"method": "dense"})
+        info = {"method": "low-rank", "l_cut": int(l_cut), "modes": int(basis.k), "fiducial": float(taus[i0]),
+                "exact_at": [float(taus[i0]), *fit.nodes], "check_dlnl": float(fit.check_error)}
+        return lnl + fit.lnl(taus), quad + fit.quad(taus), info
 
     def _low_rank_rfactor(self, tau: float):
         """The low-rank r factor at ``tau`` about ``r_0`` (no residual yet), or None."""
@@ -557,16 +582,6 @@ class PixelLikelihood:
                                          scalar.bb + r0 * lowrank._truncate(tensor.bb, l_cut, True), self.pixwin)
         ct = basis.variances(tensor.ee, tensor.bb, self._window2())
         return lowrank.low_rank_r_factor(self._add_noise(fixed), basis, ct, tau, r0, 0.0, _not_pd, t0)
-
-    @staticmethod
-    def _lowrank_info(fac) -> dict:
-        if fac.method != "low-rank":
-            return {}
-        return {"l_cut": int(fac.l_cut), "modes": lowrank.mode_count(fac.l_cut), "fiducial": float(fac.r0)}
-
-    def _timing_nodes(self) -> dict:
-        nodes = getattr(self, "_last_nodes", None)
-        return {} if nodes is None else {"exact_at": [float(x) for x in nodes]}
 
     # --- r and tau ---------------------------------------------------------------------------
     def r_tau_surface(self, r_grid=None, tau_grid=None) -> LikelihoodSurface:
@@ -610,6 +625,13 @@ class PixelLikelihood:
         for i, tau in enumerate(taus):
             fac = self._make_rfactor(float(tau))
             lnl[i] = fac.lnl(r_grid, fac.squared_projections(y))[0][0]
+            if fac.method == "low-rank":
+                fit = self._r_residual(fac, y, fac.squared_projections(y), [r_grid], [lnl[i]], lambda k: None)
+                if fit.converged:
+                    lnl[i] += fit.lnl(r_grid)[0]
+                else:
+                    fac = self._dense_rfactor(float(tau))
+                    lnl[i] = fac.lnl(r_grid, fac.squared_projections(y))[0][0]
             del fac
         total = time.perf_counter() - t0
         surf = LikelihoodSurface(r_grid, taus, lnl, self.n,

@@ -371,15 +371,10 @@ def _refine(sm: SeparationModel, data: UnitData, s: GridSettings) -> dict:
 
 
 def _threads() -> int:
-    """Worker threads for the chunks: the cores available (``FGBIAS_THREADS`` overrides)."""
-    import os
+    """Worker threads for the chunks: :func:`fgbias.threads.thread_count` (``FGBIAS_THREADS``), at most 8."""
+    from fgbias.threads import thread_count
 
-    env = os.environ.get("FGBIAS_THREADS")
-    if env:
-        return max(1, int(env))
-    from fgbias.threads import available_cores
-
-    return min(available_cores(), 8)
+    return min(thread_count(), 8)
 
 
 def run_exact(sm: SeparationModel, data: UnitData, settings: GridSettings | None = None,
@@ -400,16 +395,24 @@ def run_exact(sm: SeparationModel, data: UnitData, settings: GridSettings | None
     def work(start):
         return _refine(sm, data.take(slice(start, min(u, start + chunk))), s)
 
-    n_threads = _threads() if len(starts) > 1 else 1
-    if n_threads > 1:
-        # numpy releases the GIL in its array loops: chunks on two cores run ~1.5-1.8x faster;
-        # each chunk is independent and deterministic, so the result does not depend on it
-        from concurrent.futures import ThreadPoolExecutor
+    from fgbias.progress import progress_bar
 
-        with ThreadPoolExecutor(n_threads) as pool:
-            results = list(pool.map(work, starts))
-    else:
-        results = [work(st) for st in starts]
+    n_threads = _threads() if len(starts) > 1 else 1
+    results = []
+    with progress_bar(len(starts), "separation", unit="chunk") as bar:
+        if n_threads > 1:
+            # numpy releases the GIL in its array loops: chunks on two cores run ~1.5-1.8x faster;
+            # each chunk is independent and deterministic, so the result does not depend on it
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(n_threads) as pool:
+                for res in pool.map(work, starts):
+                    results.append(res)
+                    bar.update(1)
+        else:
+            for st in starts:
+                results.append(work(st))
+                bar.update(1)
     for start, res in zip(starts, results):
         for k in keys:
             parts[k].append(res[k])

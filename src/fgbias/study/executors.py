@@ -85,11 +85,10 @@ def _now() -> str:
 
 
 def _blas_limit(blas_threads: int | None) -> contextlib.AbstractContextManager:
-    if blas_threads is None:
-        return contextlib.nullcontext()
-    from threadpoolctl import threadpool_limits
+    # BLAS and the separation's own threads (fgbias.threads: one setting for both)
+    from fgbias.threads import limit_threads
 
-    return threadpool_limits(limits=blas_threads)
+    return limit_threads(blas_threads)
 
 
 def execute_task(
@@ -227,8 +226,9 @@ class _SerialExecutor(cf.Executor):
 def _init_local_worker(blas_threads: int | None) -> None:
     # Before the worker loads numpy/scipy, so that even a BLAS loaded later in a task honours it.
     if blas_threads is not None:
-        for var in _BLAS_ENV:
-            os.environ[var] = str(blas_threads)
+        from fgbias.threads import worker_environment
+
+        os.environ.update(worker_environment(blas_threads))
 
 
 @contextlib.contextmanager

@@ -1,0 +1,194 @@
+"""The low-rank (Woodbury) r and tau likelihoods against the dense exact path.
+
+Three levels: the harmonic basis reproduces the signal covariance of its multipoles; the
+Woodbury / determinant-lemma algebra equals a dense Cholesky of the same matrix; and the
+default likelihood (low-rank plus residual polynomial) stays within the issue's bounds of the
+dense reference (|Delta ln L| <= 0.01 over the 3-sigma range, sigma within 1%).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.linalg as sla
+
+from fgbias.errors import FgbiasError
+from fgbias.likelihood import PixelLikelihood, lowrank
+from fgbias.likelihood.signal import _window2, signal_geometry
+from fgbias.sky.mask import p06like_mask
+from fgbias.spectra import scalar_tensor
+
+from .helpers import diagonal_cov, white_noise_ensemble
+
+NSIDE = 8
+#: Planck-like white noise of the study's separations (median 0.42 uK at Nside 16), and a
+#: quieter map, where the r information reaches the highest multipoles
+SIGMAS = (0.42, 0.1)
+
+
+def _dense_lnl(cov: np.ndarray, d: np.ndarray) -> float:
+    c = sla.cho_factor(cov, lower=True)
+    return float(-0.5 * (d @ sla.cho_solve(c, d) + 2 * np.sum(np.log(np.diag(c[0]))) + d.size * np.log(2 * np.pi)))
+
+
+@pytest.fixture(scope="module")
+def geometry():
+    mask = p06like_mask(NSIDE)
+    pix = np.flatnonzero(mask)
+    return mask, pix, signal_geometry(NSIDE, pix)
+
+
+def test_harmonic_basis_reproduces_the_signal_covariance(geometry):
+    _, pix, geo = geometry
+    l_cut = 12
+    basis = lowrank.harmonic_basis(NSIDE, pix, l_cut)
+    assert basis.k == lowrank.mode_count(l_cut) == basis.y.shape[1]
+    s, t = scalar_tensor(0.1)
+    ee, bb = s.ee + 0.3 * t.ee, s.bb + 0.3 * t.bb
+    w2 = _window2(NSIDE, geo.lmax, True)
+    low = (basis.y * basis.variances(ee, bb, w2)) @ basis.y.T
+    ref = geo.covariance(lowrank._truncate(ee, l_cut, False), lowrank._truncate(bb, l_cut, False))
+    assert np.max(np.abs(low - ref)) < 1e-10 * np.max(np.abs(ref))
+    # and the two halves add up to the whole
+    high = geo.covariance(lowrank._truncate(ee, l_cut, True), lowrank._truncate(bb, l_cut, True))
+    assert np.allclose(low + high, geo.covariance(ee, bb), rtol=0, atol=1e-12 * np.max(np.abs(ref)))
+    assert lowrank.harmonic_basis(NSIDE, pix, l_cut) is basis  # cached per geometry
+
+
+def test_woodbury_forms_equal_dense_cholesky_of_the_same_matrix(geometry):
+    """No truncation involved: F + Y D Y^T by Woodbury vs Cholesky of the assembled matrix."""
+    mask, pix, geo = geometry
+    rng = np.random.default_rng(1)
+    l_cut = 9
+    basis = lowrank.harmonic_basis(NSIDE, pix, l_cut)
+    n = 2 * pix.size
+    x = rng.standard_normal((n, 40))
+    s, t = scalar_tensor(0.1)
+    fixed = geo.covariance(lowrank._truncate(s.ee, l_cut, True), lowrank._truncate(s.bb, l_cut, True))
+    fixed += x @ x.T * 1e-3 + 0.05 * np.eye(n)  # a non-diagonal N
+    d_list = [rng.uniform(0, 0.05, basis.k) for _ in range(3)] + [np.zeros(basis.k)]
+    data = rng.standard_normal((n, 2))
+    lnl, quad = lowrank.low_rank_tau(fixed.copy(), basis, d_list, data, lambda w, k: FgbiasError(w))
+    for i, d in enumerate(d_list):
+        full = fixed + (basis.y * d) @ basis.y.T
+        for j in range(2):
+            assert abs(lnl[j, i] - _dense_lnl(full, data[:, j])) < 1e-8
+    # r: F + r Y C_t Y^T through the k x k eigendecomposition, negative r included
+    ct = basis.variances(t.ee, t.bb, _window2(NSIDE, geo.lmax, True))
+    fac = lowrank.low_rank_r_factor(fixed.copy(), basis, ct, 0.1, 0.0, 0.0, lambda w, k: FgbiasError(w))
+    y2 = fac.squared_projections(data)
+    rs = np.array([0.5 * fac.r_min, 0.0, 0.07, 0.4, 2.0])
+    got = fac.lnl(rs, y2)[0]
+    for a, r in enumerate(rs):
+        full = fixed + r * (basis.y * ct) @ basis.y.T
+        for j in range(2):
+            assert abs(got[j, a] - _dense_lnl(full, data[:, j])) < 1e-8
+    assert np.all(np.isinf(fac.lnl(np.array([1.01 * fac.r_min]), y2)[0]))
+
+
+def _three_sigma(curve_lnl: np.ndarray) -> np.ndarray:
+    """Grid points of the posterior's 3-sigma range: ln L within 4.5 of the maximum."""
+    return curve_lnl >= np.max(curve_lnl) - 4.5
+
+
+@pytest.mark.parametrize("sigma", SIGMAS)
+@pytest.mark.parametrize("r_true", [0.0, 0.1])
+def test_default_r_likelihood_matches_dense_within_the_issue_bounds(geometry, sigma, r_true):
+    mask = geometry[0]
+    maps = white_noise_ensemble(NSIDE, r_true, sigma, 2, seed=11)
+    cov = diagonal_cov(NSIDE, sigma)
+    fast = PixelLikelihood(maps[0], cov, mask)
+    dense = PixelLikelihood(maps[0], cov, mask, dense=True)
+    for cf, cd in zip(fast.r_curves(maps), dense.r_curves(maps)):
+        assert cd.timing["method"] == "dense"
+        if sigma == SIGMAS[0]:  # the study's noise: the low-rank form passes its checks
+            assert cf.timing["method"] == "low-rank" and cf.timing["l_cut"] < fast.geometry.lmax
+        # (on the quiet map the residual may fail its checks: then the dense forms are used)
+        v = cd.values[_three_sigma(cd.lnl) & (cd.values >= 0)]
+        err = np.max(np.abs(cf.exact(v) - cd.exact(v)))
+        assert err <= 0.01, err
+        sf, sd = cf.summary(), cd.summary()
+        assert abs(sf["sigma"] / sd["sigma"] - 1) <= 0.01
+        assert abs(sf["mean"] - sd["mean"]) <= 0.01 * sd["sigma"]
+        if cf.timing["method"] == "dense":
+            assert np.array_equal(cf.lnl, cd.lnl)
+            continue
+        assert cf.timing["check_dlnl"] <= lowrank.CHECK_FRACTION * lowrank.DLNL_TOLERANCE
+        # exact (to round-off) at the fiducial r and at the nodes of the residual polynomial
+        nodes = np.array(cf.timing["exact_at"])
+        assert np.max(np.abs(cf.exact(nodes) - cd.exact(nodes))) < 1e-7
+
+
+@pytest.mark.parametrize("sigma", SIGMAS)
+@pytest.mark.parametrize("tau_true", [0.1, 0.13])
+def test_default_tau_likelihood_matches_dense_within_the_issue_bounds(geometry, sigma, tau_true):
+    mask = geometry[0]
+    maps = white_noise_ensemble(NSIDE, 0.1, sigma, 2, seed=12, tau=tau_true)
+    cov = diagonal_cov(NSIDE, sigma)
+    fast = PixelLikelihood(maps[0], cov, mask)
+    dense = PixelLikelihood(maps[0], cov, mask, dense=True)
+    for cf, cd in zip(fast.tau_curves(maps, r=0.1), dense.tau_curves(maps, r=0.1)):
+        assert cd.timing["method"] == "dense"
+        if sigma == SIGMAS[0]:  # the study's noise: the low-rank form passes its checks
+            assert cf.timing["method"] == "low-rank"
+        if cf.timing["method"] == "dense":  # a posterior too narrow for the grid to check on
+            assert np.array_equal(cf.lnl, cd.lnl)
+            continue
+        assert cf.timing["check_dlnl"] <= lowrank.CHECK_FRACTION * lowrank.DLNL_TOLERANCE
+        inside = _three_sigma(cd.lnl)
+        assert np.max(np.abs(cf.lnl - cd.lnl)[inside]) <= 0.01
+        sf, sd = cf.summary(), cd.summary()
+        assert abs(sf["sigma"] / sd["sigma"] - 1) <= 0.01
+        assert abs(sf["mean"] - sd["mean"]) <= 0.01 * sd["sigma"]
+        at = np.isin(np.round(cd.values, 9), np.round(cf.timing["exact_at"], 9))
+        assert at.sum() == len(cf.timing["exact_at"]) >= 4
+        assert np.max(np.abs(cf.lnl - cd.lnl)[at]) < 1e-7
+        # the quadratic form (chi2) is corrected alike
+        assert np.max(np.abs(cf.quad - cd.quad)[at]) < 1e-6
+
+
+def test_surface_uses_the_corrected_low_rank_r(geometry):
+    mask = geometry[0]
+    m = white_noise_ensemble(NSIDE, 0.1, 0.42, 1, seed=13)[0]
+    cov = diagonal_cov(NSIDE, 0.42)
+    fast = PixelLikelihood(m, cov, mask)
+    dense = PixelLikelihood(m, cov, mask, dense=True)
+    r = np.linspace(0, 0.6, 61)
+    taus = np.array([0.095, 0.1, 0.105])
+    a = fast.r_tau_surface(r_grid=r, tau_grid=taus).lnl
+    b = dense.r_tau_surface(r_grid=r, tau_grid=taus).lnl
+    inside = b >= b.max() - 4.5
+    assert np.max(np.abs(a - b)[inside]) <= 0.01
+
+
+def test_small_problems_use_the_dense_forms():
+    # Nside 4: the modes of l <= MIN_L_CUT outnumber a quarter of the pixels' values
+    mask = p06like_mask(4)
+    m = white_noise_ensemble(4, 0.1, 0.1, 1, seed=3)[0]
+    lik = PixelLikelihood(m, diagonal_cov(4, 0.1), mask)
+    assert lik.r_curve().timing["method"] == "dense"
+    assert lik.tau_curve().timing["method"] == "dense"
+    assert lowrank.default_l_cut(lik.n, lik.geometry.lmax) == lik.geometry.lmax
+
+
+def test_residual_polynomial_and_its_checked_fit():
+    res = lowrank.PolynomialResidual.fit(0.1, (0.05, 0.2, 0.3), np.array([[1.0, -2.0, 0.5], [0.0, 0.0, 3.0]]))
+    got = res(np.array([0.1, 0.05, 0.2, 0.3]))
+    assert np.allclose(got[:, 0], 0) and np.allclose(got[0, 1:], [1.0, -2.0, 0.5]) and np.allclose(got[1, 1:], [0, 0, 3])
+    free = lowrank.PolynomialResidual.fit(0.1, (0.05, 0.2), np.array([[1.0, 3.0]]), anchored=False)
+    assert np.allclose(free(np.array([0.05, 0.2]))[0], [1.0, 3.0])
+    # a cubic residual: found (three nodes and the anchor), checked by the next node
+    calls = []
+
+    def cubic(x):
+        calls.append(x)
+        v = 2.0 * (x - 0.1) - 30.0 * (x - 0.1) ** 2 + 50.0 * (x - 0.1) ** 3
+        return np.array([[v, -2 * v]])
+
+    fit = lowrank.fit_residual(0.1, 0.0, 0.3, cubic)
+    assert fit.converged and len(fit.nodes) == 4 and fit.check_error < 1e-10
+    xs = np.linspace(0, 0.3, 7)
+    assert np.allclose(fit.lnl(xs)[0], [cubic(x)[0, 0] for x in xs]) and np.allclose(fit.quad(xs)[0], -2 * fit.lnl(xs)[0])
+    # a residual no polynomial of the nodes predicts is reported as not converged
+    fit = lowrank.fit_residual(0.1, 0.0, 0.3, lambda x: np.array([[np.sin(400 * x), 0.0]]))
+    assert not fit.converged
