@@ -18,6 +18,7 @@ SECTIONS = {
     "sky": "fgbias.sky.bench",
     "separation": "fgbias.separation.bench",
     "likelihood": "fgbias.likelihood.bench",
+    "likelihood32": "fgbias.likelihood.bench:run_nside32",
     "study": "fgbias.study.bench",
 }
 
@@ -33,21 +34,23 @@ def machine() -> dict:
 def run_bench(sections: list[str] | None = None, quick: bool = False, progress: bool = True) -> dict:
     from fgbias.errors import ConfigError
 
-    names = list(SECTIONS) if sections is None else sections
+    # likelihood32 (Nside 32, minutes) only when asked for
+    names = [n for n in SECTIONS if n != "likelihood32"] if sections is None else sections
     unknown = [n for n in names if n not in SECTIONS]
     if unknown:
         raise ConfigError(f"unknown bench section {unknown[0]!r}: choose from {', '.join(SECTIONS)}")
     out: dict = {"machine": machine(), "quick": quick}
     for name in names:
+        module, _, func = SECTIONS[name].partition(":")
         try:
-            mod = importlib.import_module(SECTIONS[name])
+            mod = importlib.import_module(module)
         except ModuleNotFoundError:
             out[name] = {"skipped": "stage not available"}
             continue
         if progress:
             print(f"bench: {name} ...", flush=True)
         t0 = time.perf_counter()
-        out[name] = mod.run(quick=quick)
+        out[name] = getattr(mod, func or "run")(quick=quick)
         out[name]["section_wall_s"] = time.perf_counter() - t0
     return out
 

@@ -192,3 +192,13 @@ def test_residual_polynomial_and_its_checked_fit():
     # a residual no polynomial of the nodes predicts is reported as not converged
     fit = lowrank.fit_residual(0.1, 0.0, 0.3, lambda x: np.array([[np.sin(400 * x), 0.0]]))
     assert not fit.converged
+
+
+def test_likelihoods_print_nothing_off_a_terminal(geometry, capsys):
+    # the progress bars (fgbias.progress) appear only when stderr is a terminal
+    m = white_noise_ensemble(NSIDE, 0.1, 0.42, 1, seed=3)[0]
+    lik = PixelLikelihood(m, diagonal_cov(NSIDE, 0.42), geometry[0])
+    lik.tau_curve(r=0.1)
+    lik.r_curve()
+    out = capsys.readouterr()
+    assert out.err == "" and out.out == ""

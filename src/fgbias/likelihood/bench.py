@@ -1,34 +1,48 @@
 """Benchmark of the pixel likelihood: Nside 16 with the 74% P06-like mask (n = 4546).
 
-Times, in seconds, on a CMB (r = 0.1, tau = 0.1) plus white-noise map with diagonal N:
+The default (low-rank, :mod:`fgbias.likelihood.lowrank`) and the dense exact forms run side
+by side on the same map, so that their ratio is meaningful on a loaded machine.  Times in
+seconds, on a CMB (r = 0.1, tau = 0.1) plus white-noise (0.42 uK, the median of the study's
+separations) map with diagonal N:
 
-``geometry_s``        the signal-covariance geometry and Wigner tables (once per mask);
-``r_setup_s``         S_scalar, S_tensor, Cholesky, reduction and eigendecomposition;
-``r_per_point_s``     each further r value (O(n));
-``r_curve_s``         a full r likelihood (>= 1000 points, summary included; target <= 20 s);
-``r_brute_per_point_s``  one r value by Cholesky, for comparison;
-``tau_per_point_s``, ``tau_curve_s``  the tau likelihood on the 35 shipped values (target <= 60 s).
+``geometry_s``              signal-covariance geometry and Wigner tables (once per mask);
+``basis_s``                 the harmonic basis of the low-rank forms (once per mask);
+``r_curve_s``               a full r likelihood (>= 1000 points, setup and summary included;
+                            target <= 2 s), ``dense.r_curve_s`` the dense one, ``r_ratio`` their
+                            ratio (dense / low-rank);
+``tau_curve_s``             the tau likelihood on the 35 shipped values (target <= 3 s), with
+                            ``dense.tau_curve_s`` and ``tau_ratio``;
+``r_error``, ``tau_error``  max ``|Delta ln L|`` over the dense curve's 3-sigma range
+                            (``ln L >= max - 4.5``), relative change of sigma and mean shift in
+                            sigma, against the dense path (bounds 0.01, 1%);
+``load_average_1min``       the machine's load when the section started.
 
-``load_average`` is the machine's 1-minute load when the benchmark started: dense linear
-algebra slows down several-fold when another process competes for the cores.
+``fgbias bench --only likelihood32`` times Nside 32 (n about 18,000) with the same code in a
+child process and reports its peak resident memory (low-rank forms only: the dense r form
+needs an 18,000 x 18,000 eigendecomposition).
 """
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
+import sys
 import time
 
 import numpy as np
 
 #: Targets of the issue on the 2-core reference machine (seconds).
-TARGET_R_CURVE_S = 20.0
-TARGET_TAU_CURVE_S = 60.0
-#: White noise per Q/U pixel [uK_CMB] (about the combined Planck-like sensitivity at Nside 16
-#: inflated by foreground marginalization).
-NOISE_UK = 0.4
+TARGET_R_CURVE_S = 2.0
+TARGET_TAU_CURVE_S = 3.0
+#: Peak memory allowed at Nside 32 (bytes).
+TARGET_PEAK_BYTES = 8e9
+#: White noise per Q/U pixel [uK_CMB]: the median posterior sigma of the study's separations
+#: at Nside 16 (Planck-like noise inflated by foreground marginalization).
+NOISE_UK = 0.42
 
 
-def _problem(nside: int, seed: int = 2024):
+def _problem(nside: int, seed: int = 2024, noise: float = NOISE_UK):
     from fgbias.products import CMBCovariance
     from fgbias.seeds import stream
     from fgbias.sky.cmb import cmb_realization
@@ -37,13 +51,34 @@ def _problem(nside: int, seed: int = 2024):
     npix = 12 * nside**2
     mask = p06like_mask(nside, 0.74)
     cmb = cmb_realization(nside, 0.1, seed)
-    m = cmb + NOISE_UK * stream(seed, "noise", 0, "bench").standard_normal((2, npix))
-    cov = CMBCovariance("diagonal", np.full((2, npix), NOISE_UK**2))
+    m = cmb + noise * stream(seed, "noise", 0, "bench").standard_normal((2, npix))
+    cov = CMBCovariance("diagonal", np.full((2, npix), noise**2))
     return m, cov, mask
 
 
+def _errors(fast, dense) -> dict:
+    """Max |Delta ln L| over the dense curve's 3-sigma range, sigma ratio, mean shift."""
+    inside = dense.lnl >= np.max(dense.lnl) - 4.5
+    if dense.param == "r":
+        v = dense.values[inside & (dense.values >= 0)]
+        dl = float(np.max(np.abs(fast.exact(v) - dense.exact(v))))
+    else:
+        dl = float(np.max(np.abs(fast.lnl - dense.lnl)[inside]))
+    sf, sd = fast.summary(), dense.summary()
+    return {"max_abs_dlnl_3sigma": dl, "sigma_rel_change": float(sf["sigma"] / sd["sigma"] - 1),
+            "mean_shift_sigma": float((sf["mean"] - sd["mean"]) / sd["sigma"])}
+
+
+def _timed_curves(lik, what: str):
+    t0 = time.perf_counter()
+    curve = lik.r_curve(tau=0.1) if what == "r" else lik.tau_curve(r=0.1)
+    curve.summary()
+    return curve, time.perf_counter() - t0
+
+
 def run(quick: bool = False) -> dict:
-    """Time the likelihood stages; ``quick`` uses Nside 8 (n = 1136)."""
+    """Time the likelihood, low-rank and dense side by side; ``quick`` uses Nside 8 (n = 1136)."""
+    from fgbias.likelihood import lowrank
     from fgbias.likelihood.pixlike import PixelLikelihood
     from fgbias.likelihood.signal import clear_geometry_cache
 
@@ -51,52 +86,69 @@ def run(quick: bool = False) -> dict:
     load = os.getloadavg()[0]
     m, cov, mask = _problem(nside)
     clear_geometry_cache()
+    lowrank.clear_basis_cache()
+    t0 = time.perf_counter()
+    fast = PixelLikelihood(m, cov, mask)
+    t_geo = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    lowrank.harmonic_basis(nside, fast.pixels, lowrank.default_l_cut(fast.n, fast.geometry.lmax))
+    t_basis = time.perf_counter() - t0
+    dense = PixelLikelihood(m, cov, mask, dense=True)
+
+    out: dict = {"nside": nside, "n": int(fast.n), "n_pixels": int(fast.pixels.size),
+                 "load_average_1min": float(load), "noise_uK": NOISE_UK,
+                 "geometry_s": float(t_geo), "geometry_mbytes": float(fast.geometry.nbytes / 1e6),
+                 "basis_s": float(t_basis), "dense": {}}
+    for what in ("r", "tau"):
+        cf, tf = _timed_curves(fast, what)
+        cd, td = _timed_curves(dense, what)
+        out[f"{what}_curve_s"] = float(tf)
+        out[f"{what}_points"] = int(cf.values.size)
+        out[f"{what}_method"] = cf.timing.get("method")
+        out[f"{what}_lowrank"] = {k: cf.timing[k] for k in ("l_cut", "modes", "exact_at", "check_dlnl") if k in cf.timing}
+        out["dense"][f"{what}_curve_s"] = float(td)
+        out[f"{what}_ratio"] = float(td / tf)
+        out[f"{what}_error"] = _errors(cf, cd)
+        out[f"{what}_summary"] = {k: cf.summary()[k] for k in ("mean", "sigma", "ml")}
+    out["load_average_1min_end"] = float(os.getloadavg()[0])
+    out.update(target_r_curve_s=TARGET_R_CURVE_S, target_tau_curve_s=TARGET_TAU_CURVE_S,
+               r_curve_within_target=bool(out["r_curve_s"] <= TARGET_R_CURVE_S),
+               tau_curve_within_target=bool(out["tau_curve_s"] <= TARGET_TAU_CURVE_S))
+    return out
+
+
+def _child(nside: int) -> None:  # pragma: no cover - run in a subprocess by run_nside32
+    import resource
+
+    from fgbias.likelihood.pixlike import PixelLikelihood
+
+    m, cov, mask = _problem(nside)
+    res: dict = {"nside": nside}
     t0 = time.perf_counter()
     lik = PixelLikelihood(m, cov, mask)
-    t_geo = time.perf_counter() - t0
+    res.update(n=int(lik.n), geometry_s=time.perf_counter() - t0)
+    for what in ("tau", "r"):
+        curve, t = _timed_curves(lik, what)
+        res[f"{what}_curve_s"] = t
+        res[f"{what}_method"] = curve.timing.get("method")
+        res[f"{what}_lowrank"] = {k: curve.timing[k] for k in ("l_cut", "modes", "exact_at", "check_dlnl") if k in curve.timing}
+        res[f"{what}_summary"] = {k: curve.summary()[k] for k in ("mean", "sigma")}
+    res["peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    print(json.dumps(res))
 
+
+def run_nside32(quick: bool = False) -> dict:
+    """Nside 32 (Nside 16 with ``quick``) in a child process: times and peak resident memory."""
+    nside = 16 if quick else 32
+    load = os.getloadavg()[0]
+    code = f"from fgbias.likelihood.bench import _child; _child({nside})"
+    env = dict(os.environ, FGBIAS_PROGRESS="0")
     t0 = time.perf_counter()
-    curve = lik.r_curve(tau=0.1)
-    summary = curve.summary()
-    t_rcurve = time.perf_counter() - t0
-    fac = lik.r_factor(0.1)
-
-    many = np.linspace(0.0, 0.5, 20001)
-    t0 = time.perf_counter()
-    curve.exact(many)
-    t_point = (time.perf_counter() - t0) / many.size
-
-    r_brute = (0.0, 0.1, 0.2)
-    t0 = time.perf_counter()
-    for r in r_brute:
-        lik.log_likelihood(r, 0.1)
-    t_brute = (time.perf_counter() - t0) / len(r_brute)
-
-    t0 = time.perf_counter()
-    tcurve = lik.tau_curve(r=0.1)
-    tsum = tcurve.summary()
-    t_tau = time.perf_counter() - t0
-
-    return {
-        "nside": nside,
-        "n": int(lik.n),
-        "n_pixels": int(lik.pixels.size),
-        "load_average_1min": float(load),
-        "geometry_s": float(t_geo),
-        "geometry_mbytes": float(lik.geometry.nbytes / 1e6),
-        "r_setup_s": float(fac.setup_s),
-        "r_points": int(curve.values.size),
-        "r_per_point_s": float(t_point),
-        "r_curve_s": float(t_rcurve),
-        "r_curve_with_geometry_s": float(t_rcurve + t_geo),
-        "r_brute_per_point_s": float(t_brute),
-        "tau_points": int(tcurve.values.size),
-        "tau_per_point_s": float(t_tau / tcurve.values.size),
-        "tau_curve_s": float(t_tau),
-        "target_r_curve_s": TARGET_R_CURVE_S,
-        "target_tau_curve_s": TARGET_TAU_CURVE_S,
-        "r_curve_within_target": bool(t_rcurve + t_geo <= TARGET_R_CURVE_S),
-        "tau_curve_within_target": bool(t_tau <= TARGET_TAU_CURVE_S),
-        "r_summary": {k: summary[k] for k in ("mean", "sigma", "ml", "upper95")},
-        "tau_summary": {k: tsum[k] for k in ("mean", "sigma", "ml")},
-    }
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    if proc.returncode != 0:
+        return {"nside": nside, "failed": proc.stderr.strip().splitlines()[-1:] or ["no output"]}
+    res = json.loads(proc.stdout.strip().splitlines()[-1])
+    res.update(load_average_1min=float(load), wall_s=time.perf_counter() - t0,
+               peak_gbytes=res["peak_rss_bytes"] / 1e9, target_peak_gbytes=TARGET_PEAK_BYTES / 1e9,
+               peak_within_target=bool(res["peak_rss_bytes"] <= TARGET_PEAK_BYTES))
+    return res
