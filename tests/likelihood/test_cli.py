@@ -124,3 +124,23 @@ def test_existing_output_is_kept(tmp_path, capsys):
     assert (out / "keep.txt").exists()
     code, io = _run(["likelihood", sep, "--param", "tau", "--out", out, "--overwrite"], capsys)
     assert code == 0 and (out / "tau_summary.json").exists() and not (out / "keep.txt").exists()
+
+
+def test_exact_dense_flag_selects_the_dense_reference(tmp_path, capsys):
+    # Nside 8 (where the default is the low-rank form), noise of the study's separations
+    cmb = white_noise_ensemble(8, 0.1, 0.42, 1, seed=22)[0]
+    sep = tmp_path / "sep"
+    sep.mkdir()
+    write_cmb_mean(sep / "cmb_mean.fits", cmb)
+    write_covariance(sep / "cmb_cov.h5", diagonal_cov(8, 0.42))
+    write_map(sep / "mask.fits", np.asarray(p06like_mask(8), float)[None], unit="dimensionless", names=("MASK",))
+    out = {}
+    for flag in ([], ["--exact-dense"]):
+        dest = tmp_path / ("dense" if flag else "fast")
+        code, io = _run(["likelihood", sep, "--param", "tau", "--r", "0.1", "--out", dest, *flag], capsys)
+        assert code == 0, io.err
+        out[bool(flag)] = json.loads((dest / "tau_summary.json").read_text())
+    assert out[True]["inputs"]["exact_dense"] and not out[False]["inputs"]["exact_dense"]
+    assert out[True]["timing"]["method"] == "dense" and out[False]["timing"]["method"] == "low-rank"
+    assert abs(out[False]["sigma"] / out[True]["sigma"] - 1) <= 0.01
+    assert abs(out[False]["mean"] - out[True]["mean"]) <= 0.01 * out[True]["sigma"]

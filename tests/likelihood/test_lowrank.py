@@ -75,7 +75,7 @@ def test_woodbury_forms_equal_dense_cholesky_of_the_same_matrix(geometry):
             assert abs(lnl[j, i] - _dense_lnl(full, data[:, j])) < 1e-8
     # r: F + r Y C_t Y^T through the k x k eigendecomposition, negative r included
     ct = basis.variances(t.ee, t.bb, _window2(NSIDE, geo.lmax, True))
-    fac = lowrank.low_rank_r_factor(fixed.copy(), basis, ct, 0.1, 0.0, 0.0, lambda w, k: FgbiasError(w))
+    fac = lowrank.low_rank_r_factor(fixed.copy(), basis, ct, 0.1, 0.0, lambda w, k: FgbiasError(w))
     y2 = fac.squared_projections(data)
     rs = np.array([0.5 * fac.r_min, 0.0, 0.07, 0.4, 2.0])
     got = fac.lnl(rs, y2)[0]

@@ -35,25 +35,32 @@ r at fixed tau.  ``F = N + S_scalar(tau) + r_0 S_tensor,high(tau)`` and the low 
 
 O(k) per r, for ``1 + r mu_max > 0``.
 
-Truncation and its criterion.  Above ``l_cut`` the dependence on the parameter is dropped:
-the likelihood is exact at ``theta_0`` and, in the isotropic (full-sky, ``f_sky``-scaled)
-approximation, the error ``Delta ln L`` of a map drawn from the model has zero mean to first
-order and standard deviation::
+Truncation, residual and the stated criterion.  Above ``l_cut`` the parameter dependence is
+dropped, so the low-rank ``ln L_lr`` is exact at ``theta_0`` only.  Its error
+``R(theta) = ln L(theta) - ln L_lr(theta)`` is not small: for Planck-like noise the tensor
+spectrum carries r information at every multipole (``C_l^t w_l^2 / N_l`` is still ~0.03 at
+``l = 4 Nside``) and ``C_l^EE`` still moves by a few % at ``l ~ 40-60`` across the tau grid (the
+isotropic estimate ``sigma_R^2 = 1/2 sum_{l > l_cut} f_sky (2l+1) sum_X [dC_l w_l^2 /
+(C_l w_l^2 + N_l)]^2``, :func:`truncation_sigma`, is 0.1-0.5 for |dr| = 0.1 or |dtau| = 0.02 at
+any affordable ``l_cut``).  But ``R`` is a smooth function of the parameter, because what
+was dropped is a sum of many weak, nearly linear modes.  So:
 
-    sigma_Delta(theta)^2 = 1/2 sum_{l > l_cut} f_sky (2l+1) sum_{X=E,B} [dC_l^X(theta) w_l^2 / (C_l^X w_l^2 + N_l)]^2
+1. ``l_cut`` is chosen by cost (:func:`default_l_cut`): the largest with ``k <= n / 4``
+   (``l_cut = 22``, k = 1050 at Nside 16 with the 74% mask; 11 at Nside 8); the reionization
+   bump (l < 10) and the strongly nonlinear low-l B modes are always inside.
+2. ``R`` is fitted by a polynomial in ``theta - theta_0`` (zero at ``theta_0``, where it is
+   exact) through dense values (one Cholesky of ``S + N`` each) at nested points of the
+   posterior's +-3.5 sigma range (:data:`NODE_FRACTIONS`): the middle, the ends, then the
+   quarter points.
+3. Criterion: every new dense value is first predicted by the current polynomial; the fit is
+   accepted when the prediction is within ``CHECK_FRACTION x 0.01 = 0.003`` in ln L
+   (:func:`fit_residual`).  If the nodes run out first, the dense forms are used instead
+   (the caller's fallback), so the result is either checked or exact.
 
-with ``dC_l = C_l(theta) - C_l(theta_0)`` and ``N_l = Omega_pix / mean(1 / sigma_pix^2)`` the
-inverse-variance white-noise level of ``N``.  :func:`choose_l_cut` takes the smallest
-``l_cut`` with ``3 sigma_Delta <= tolerance`` (default :data:`DLNL_TOLERANCE` = 0.01) over
-the whole parameter range asked for (all 35 tau of the shipped grid; for r, the range below),
-and reports ``l_cut = lmax`` (no truncation) when none is smaller.  Where ``k`` would exceed
-``n / 2`` the low-rank path is no faster than the dense one and the caller uses the dense
-(exact) path instead (:data:`MAX_RANK_FRACTION`).  The tests compare with the dense path.
-
-For r the tensor spectrum carries information at every multipole (``C_l^t w_l^2 / N_l`` is
-still ~0.03 at ``l = 4 Nside`` for Planck-like noise), so the criterion, evaluated for
-``|r - r_0| <= R_RANGE``, typically asks for ``l_cut = lmax`` and the exact dense path is
-used; the low-rank r path pays off only for noisier maps.
+The curve is then exact (to round-off) at ``theta_0`` and the nodes, and within the check
+elsewhere in the range; the tests and ``fgbias bench`` compare it with the dense path over the
+3-sigma range (|Delta ln L| <= 0.01, sigma within 1%).  Outside the range the posterior weight
+is below e^-6 and the curve is the low-rank form plus the polynomial's extrapolation.
 
 Numerics: Cholesky, triangular solves and symmetric eigendecompositions only, no explicit
 inverse.  All quantities in uK_CMB (maps) and uK_CMB^2 (covariances, spectra).
@@ -77,20 +84,18 @@ __all__ = [
     "DLNL_TOLERANCE",
     "HarmonicBasis",
     "LowRankRFactor",
-    "choose_l_cut",
+    "PolynomialResidual",
+    "ResidualFit",
+    "default_l_cut",
+    "fit_residual",
     "harmonic_basis",
+    "low_rank_r_factor",
     "low_rank_tau",
     "mode_count",
-    "truncation_sigma",
 ]
 
-#: Allowed |Delta ln L| of the truncation (the issue's acceptance bound); the criterion asks
-#: for 3 sigma of the estimated error below it.
+#: Allowed |Delta ln L| of the truncation over the posterior's 3-sigma range (the acceptance bound).
 DLNL_TOLERANCE = 0.01
-#: The low-rank path is used only when k <= MAX_RANK_FRACTION * n (else dense is as fast).
-MAX_RANK_FRACTION = 0.5
-#: Half-width of the r range over which the r truncation criterion is evaluated.
-R_RANGE = 0.5
 #: Fiducial tau (the value nearest it on the grid) and r at which the dropped part is held.
 TAU_FIDUCIAL = 0.1
 R_FIDUCIAL = 0.0
@@ -193,71 +198,7 @@ def clear_basis_cache() -> None:
     _CACHE.clear()
 
 
-# --- truncation criterion ---------------------------------------------------------------------
-def white_noise_level(noise_diag: np.ndarray, nside: int) -> float:
-    """``N_l = Omega_pix / mean(1 / sigma^2)`` (uK_CMB^2 sr): the inverse-variance white level."""
-    inv = 1.0 / np.maximum(np.asarray(noise_diag, dtype=float), 1e-300)
-    return float(4.0 * math.pi / (12 * nside**2) / np.mean(inv))
-
-
-def truncation_sigma(
-    l_cut: int,
-    reference: tuple[np.ndarray, np.ndarray],
-    changes: list[tuple[np.ndarray, np.ndarray]],
-    window2: np.ndarray,
-    noise_l: float,
-    fsky: float,
-    lmax: int,
-) -> float:
-    """Largest estimated standard deviation of ``Delta ln L`` from dropping ``changes`` above ``l_cut``.
-
-    Parameters
-    ----------
-    l_cut : int
-    reference : (cl_ee, cl_bb)
-        Spectra at the fiducial point (uK_CMB^2), ``l = 0..>= lmax``.
-    changes : list of (dcl_ee, dcl_bb)
-        ``C_l(theta) - C_l(theta_0)`` at each parameter value of the range.
-    window2 : ndarray
-        Squared pixel window on ``l = 0..lmax``.
-    noise_l : float
-        White noise level ``N_l`` (uK_CMB^2 sr).
-    fsky : float
-        Unmasked fraction of the sky.
-    lmax : int
-        Band limit of ``S``.
-
-    Returns
-    -------
-    float
-        ``max_theta sigma_Delta(theta)`` (see the module docstring); 0 when ``l_cut >= lmax``.
-    """
-    ell = np.arange(l_cut + 1, lmax + 1)
-    if ell.size == 0:
-        return 0.0
-    w2 = window2[ell]
-    modes = fsky * (2 * ell + 1)
-    worst = 0.0
-    for dee, dbb in changes:
-        x = 0.0
-        for ref, d in ((reference[0], dee), (reference[1], dbb)):
-            x += float(np.sum(modes * (d[ell] * w2 / (ref[ell] * w2 + noise_l)) ** 2))
-        worst = max(worst, math.sqrt(0.5 * x))
-    return worst
-
-
-def choose_l_cut(sigma_of: Callable[[int], float], lmax: int, tolerance: float = DLNL_TOLERANCE) -> tuple[int, float]:
-    """Smallest ``l_cut`` in ``MIN_L_CUT..lmax`` with ``3 sigma_of(l_cut) <= tolerance``.
-
-    ``sigma_of`` decreases with ``l_cut`` (fewer multipoles dropped); returns ``(l_cut, sigma)``.
-    """
-    for l_cut in range(min(MIN_L_CUT, lmax), lmax + 1):
-        s = sigma_of(l_cut)
-        if 3.0 * s <= tolerance:
-            return l_cut, s
-    return lmax, 0.0  # pragma: no cover - sigma_of(lmax) is 0
-
-
+# --- the multipole split ---------------------------------------------------------------------
 def default_l_cut(n: int, lmax: int, budget: float = RANK_BUDGET) -> int:
     """Largest ``l_cut < lmax`` with ``mode_count(l_cut) <= budget n``.
 
@@ -371,7 +312,6 @@ class LowRankRFactor:
     logdet_f: float
     l_cut: int
     r0: float
-    sigma_estimate: float
     setup_s: float
     method: str = "low-rank"
 
@@ -413,7 +353,7 @@ class _LowRankRExact:
 
     def __init__(self, fac: LowRankRFactor, y2: np.ndarray) -> None:
         self.fac = LowRankRFactor(fac.tau, fac.n, np.empty((0, 0)), np.empty((0, 0)), fac.mu, fac.logdet_f,
-                                  fac.l_cut, fac.r0, fac.sigma_estimate, fac.setup_s)
+                                  fac.l_cut, fac.r0, fac.setup_s)
         self.y2 = y2
 
     def __call__(self, r: np.ndarray) -> np.ndarray:
@@ -426,7 +366,6 @@ def low_rank_r_factor(
     tensor_variances: np.ndarray,
     tau: float,
     r0: float,
-    sigma_estimate: float,
     not_pd: Callable[[str, int], FgbiasError],
     t0: float | None = None,
 ) -> LowRankRFactor:
@@ -440,7 +379,7 @@ def low_rank_r_factor(
     mu = np.maximum(mu, 0.0)  # round-off below 0 of a Gram matrix
     proj = np.ascontiguousarray(q.T @ u.T)
     return LowRankRFactor(float(tau), n, chol, proj, mu, _logdet(chol), basis.l_cut, float(r0),
-                          float(sigma_estimate), time.perf_counter() - t0)
+                          time.perf_counter() - t0)
 
 
 # --- residual correction ----------------------------------------------------------------------

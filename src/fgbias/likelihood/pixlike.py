@@ -581,7 +581,7 @@ class PixelLikelihood:
         fixed = self.geometry.covariance(scalar.ee + r0 * lowrank._truncate(tensor.ee, l_cut, True),
                                          scalar.bb + r0 * lowrank._truncate(tensor.bb, l_cut, True), self.pixwin)
         ct = basis.variances(tensor.ee, tensor.bb, self._window2())
-        return lowrank.low_rank_r_factor(self._add_noise(fixed), basis, ct, tau, r0, 0.0, _not_pd, t0)
+        return lowrank.low_rank_r_factor(self._add_noise(fixed), basis, ct, tau, r0, _not_pd, t0)
 
     # --- r and tau ---------------------------------------------------------------------------
     def r_tau_surface(self, r_grid=None, tau_grid=None) -> LikelihoodSurface:
