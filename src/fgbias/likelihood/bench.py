@@ -15,6 +15,10 @@ separations) map with diagonal N:
 ``r_error``, ``tau_error``  max ``|Delta ln L|`` over the dense curve's 3-sigma range
                             (``ln L >= max - 4.5``), relative change of sigma and mean shift in
                             sigma, against the dense path (bounds 0.01, 1%);
+``*_cpu_s``, ``*_cpu_ratio``  the same in CPU seconds of this process (all its threads): on a
+                            machine shared with other jobs the wall times measure the others,
+                            and with one thread (``FGBIAS_THREADS=1``) the CPU time is close to
+                            the wall time the same work takes on a quiet core;
 ``load_average_1min``       the machine's load when the section started.
 
 ``fgbias bench --only likelihood32`` times Nside 32 (n about 18,000) with the same code in a
@@ -70,10 +74,11 @@ def _errors(fast, dense) -> dict:
 
 
 def _timed_curves(lik, what: str):
-    t0 = time.perf_counter()
+    """The curve, its wall time and its CPU time (all threads of this process), seconds."""
+    t0, c0 = time.perf_counter(), time.process_time()
     curve = lik.r_curve(tau=0.1) if what == "r" else lik.tau_curve(r=0.1)
     curve.summary()
-    return curve, time.perf_counter() - t0
+    return curve, time.perf_counter() - t0, time.process_time() - c0
 
 
 def run(quick: bool = False) -> dict:
@@ -100,9 +105,12 @@ def run(quick: bool = False) -> dict:
                  "geometry_s": float(t_geo), "geometry_mbytes": float(fast.geometry.nbytes / 1e6),
                  "basis_s": float(t_basis), "dense": {}}
     for what in ("r", "tau"):
-        cf, tf = _timed_curves(fast, what)
-        cd, td = _timed_curves(dense, what)
+        cf, tf, cpu_f = _timed_curves(fast, what)
+        cd, td, cpu_d = _timed_curves(dense, what)
         out[f"{what}_curve_s"] = float(tf)
+        out[f"{what}_curve_cpu_s"] = float(cpu_f)
+        out["dense"][f"{what}_curve_cpu_s"] = float(cpu_d)
+        out[f"{what}_cpu_ratio"] = float(cpu_d / cpu_f)
         out[f"{what}_points"] = int(cf.values.size)
         out[f"{what}_method"] = cf.timing.get("method")
         out[f"{what}_lowrank"] = {k: cf.timing[k] for k in ("l_cut", "modes", "exact_at", "check_dlnl") if k in cf.timing}
@@ -128,8 +136,9 @@ def _child(nside: int) -> None:  # pragma: no cover - run in a subprocess by run
     lik = PixelLikelihood(m, cov, mask)
     res.update(n=int(lik.n), geometry_s=time.perf_counter() - t0)
     for what in ("tau", "r"):
-        curve, t = _timed_curves(lik, what)
+        curve, t, cpu = _timed_curves(lik, what)
         res[f"{what}_curve_s"] = t
+        res[f"{what}_curve_cpu_s"] = cpu
         res[f"{what}_method"] = curve.timing.get("method")
         res[f"{what}_lowrank"] = {k: curve.timing[k] for k in ("l_cut", "modes", "exact_at", "check_dlnl") if k in curve.timing}
         res[f"{what}_summary"] = {k: curve.summary()[k] for k in ("mean", "sigma")}

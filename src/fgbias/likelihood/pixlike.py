@@ -17,11 +17,13 @@ slightly negative r included.
 tau (r fixed).  One Cholesky of ``S(tau) + N`` per tau of the shipped grid (35 values,
 0.03..0.20); ``ln det`` from the factor's diagonal, the quadratic form from one triangular solve.
 
-Fast path (default).  Unless ``dense=True`` (``--exact-dense``), the tau likelihood and, where
-its truncation criterion allows, the r likelihood use the low-rank (Woodbury) forms of
-:mod:`fgbias.likelihood.lowrank`: one Cholesky of a fixed part per map and small k x k
-problems per point, the parameter dependence above a multipole ``l_cut`` (chosen by a stated
-criterion) held at a fiducial value.  The dense forms above stay as the exact reference.
+Low-rank forms (default).  Unless ``dense=True`` (``--exact-dense``), both likelihoods use the
+Woodbury forms of :mod:`fgbias.likelihood.lowrank`: one Cholesky of a fixed part per map and
+k x k problems per point for the multipoles ``l <= l_cut``, the dependence above ``l_cut``
+restored by a residual polynomial fitted on a few dense values about the posterior and
+checked on the next one; where a check fails the dense forms above are used.  They stay the
+exact reference of the tests.  ``r_curves`` of more than ``lowrank.MAX_MAPS`` maps uses the
+dense r form (one eigendecomposition shared by all maps).
 
 Numerics: Cholesky and triangular solves only, no explicit inverse.  If ``S + N`` is not
 positive definite a :class:`~fgbias.errors.FgbiasError` says so; ``regularization`` (uK_CMB^2)
@@ -40,12 +42,12 @@ import scipy.linalg as sla
 from scipy.linalg import lapack
 
 from fgbias.errors import FgbiasError, MapError
-from fgbias.likelihood import lowrank
-from fgbias.progress import progress_bar
 from fgbias.io import nside_of_length
+from fgbias.likelihood import lowrank
 from fgbias.likelihood.signal import SignalGeometry, signal_geometry
 from fgbias.likelihood.summary import CONTAINED_DLNL, LikelihoodCurve, LikelihoodSurface
 from fgbias.products import CMBCovariance
+from fgbias.progress import progress_bar
 from fgbias.spectra import CMBSpectra, scalar_tensor, tau_grid
 
 __all__ = ["PixelLikelihood", "default_r_grid", "DEFAULT_R_MAX", "DEFAULT_R_POINTS"]
@@ -532,8 +534,8 @@ class PixelLikelihood:
         return lowrank.default_l_cut(self.n, self.geometry.lmax) if self.l_cut is None else int(self.l_cut)
 
     def _low_rank_tau(self, data, taus, spectra, r, progress):
-        """The tau likelihood by Woodbury about ``tau_0`` plus the quadratic residual (module
-        :mod:`~fgbias.likelihood.lowrank`); dense when there are too few grid values."""
+        """The tau likelihood by Woodbury about ``tau_0`` plus the checked residual polynomial
+        (:mod:`~fgbias.likelihood.lowrank`); dense for a short grid or when a check fails."""
         i0 = int(np.argmin(np.abs(taus - lowrank.TAU_FIDUCIAL)))
         l_cut = self._l_cut()
         if taus.size <= 8 or l_cut >= self.geometry.lmax:
