@@ -89,3 +89,18 @@ def test_command_start_up_imports_no_heavy_library():
             "print('HEAVY', heavy)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert "HEAVY []" in out
+
+
+def test_exact_separation_prints_nothing_off_a_terminal_and_a_bar_on_one(capsys, monkeypatch):
+    from fgbias.config import ModelConfig
+    from fgbias.separation import separate
+    from fgbias.separation.synthetic import synthetic_sky
+
+    monkeypatch.delenv("FGBIAS_PROGRESS", raising=False)
+    obs = synthetic_sky(2, seed=41).observation
+    separate(obs, ModelConfig(), n_samples=0)
+    out = capsys.readouterr()
+    assert out.err == "" and out.out == ""
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True, raising=False)
+    separate(obs, ModelConfig(), n_samples=0)
+    assert "separation" in capsys.readouterr().err
