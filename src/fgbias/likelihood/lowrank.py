@@ -225,7 +225,9 @@ def _truncate(cl: np.ndarray, l_cut: int, high: bool) -> np.ndarray:
 
 def _cholesky(a: np.ndarray, what: str, not_pd: Callable[[str, int], FgbiasError]) -> np.ndarray:
     try:
-        return sla.cholesky(a, lower=True, overwrite_a=True, check_finite=False)
+        # a is symmetric, so a.T is the same matrix in Fortran order, which LAPACK factors in
+        # place (a C-ordered argument would be copied first: 2.6 GB at Nside 32); U^T = L
+        return sla.cholesky(a.T, lower=False, overwrite_a=True, check_finite=False).T
     except np.linalg.LinAlgError:
         raise not_pd(what, a.shape[0]) from None
 
