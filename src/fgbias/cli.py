@@ -190,9 +190,9 @@ def main(argv: list[str] | None = None) -> int:
     debug = "--debug" in args or os.environ.get(DEBUG_ENV, "").strip() not in ("", "0")
     args = [a for a in args if a != "--debug"]
     io.COMMAND_LINE = ["fgbias", *args]
-    configure_threads()
     old_handlers = install_signal_handlers()
     try:
+        configure_threads()  # FGBIAS_THREADS (fgbias.threads); a bad value is a user error
         status = app(args=args, standalone_mode=False)
     except FgbiasError as exc:
         typer.echo(f"fgbias: error: {exc}", err=True)

@@ -90,11 +90,14 @@ def run_likelihood(
     mask: Path | None = None,
     overwrite: bool = False,
     noise: str | None = None,
+    dense: bool = False,
 ) -> dict:
     """The work behind ``fgbias likelihood``; returns the summary written to ``*_summary.json``.
 
     ``noise`` names the hand-off (:mod:`fgbias.separation.handoff`): which of the separation's
     covariances of the CMB map is used as ``N`` (default :data:`DEFAULT_HANDOFF`).
+    ``dense=True`` (``--exact-dense``) uses the dense exact forms instead of the low-rank ones
+    (:mod:`fgbias.likelihood.lowrank`), the reference they are tested against.
     """
     from fgbias.atomic import atomic_directory, check_output
     from fgbias.separation.handoff import DEFAULT_HANDOFF, get_handoff
@@ -118,11 +121,12 @@ def run_likelihood(
     check_output(Path(out), overwrite, inputs=(Path(sepdir), mask))
 
     cmb, cov, mk, mpath = _read_inputs(Path(sepdir), mask, noise)
-    lik = PixelLikelihood(cmb, cov, mk, regularization=regularization)
+    lik = PixelLikelihood(cmb, cov, mk, regularization=regularization, dense=dense)
     tag = param.replace(",", "_")
     inputs = {"sepdir": str(Path(sepdir).resolve()), "mask": str(Path(mpath).resolve()),
               "noise": noise, "covariance_kind": cov.kind, "n_pixels": int(lik.pixels.size), "n": int(lik.n),
-              "nside": int(lik.nside), "regularization_uK2": float(regularization)}
+              "nside": int(lik.nside), "regularization_uK2": float(regularization),
+              "exact_dense": bool(dense)}
 
     if param == "r":
         curve = lik.r_curve(r_grid, tau=tau, points=points)
@@ -177,10 +181,12 @@ def likelihood_cmd(
                                                                  "(the default: frequentist error of the posterior-mean map) "
                                                                  "or marginal (the posterior covariance, the paper's recipe)",
                                                  show_default=False)] = None,
+    exact_dense: Annotated[bool, typer.Option("--exact-dense", help="dense exact forms (the reference; slow) instead of the low-rank ones")] = False,
 ) -> None:
     """Exact pixel likelihood of r and/or tau from a separation's CMB map and covariance."""
     s = run_likelihood(sepdir, param, out, tau=tau, r=r, r_max=r_max, points=points,
-                       regularization=regularization, mask=mask, overwrite=overwrite, noise=noise)
+                       regularization=regularization, mask=mask, overwrite=overwrite, noise=noise,
+                       dense=exact_dense)
     if s.get("noise_note"):
         typer.echo(f"note: {s['noise_note']}", err=True)
     typer.echo(f"wrote {out}: " + _one_line(s))

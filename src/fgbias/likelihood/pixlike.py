@@ -17,6 +17,14 @@ slightly negative r included.
 tau (r fixed).  One Cholesky of ``S(tau) + N`` per tau of the shipped grid (35 values,
 0.03..0.20); ``ln det`` from the factor's diagonal, the quadratic form from one triangular solve.
 
+Low-rank forms (default).  Unless ``dense=True`` (``--exact-dense``), both likelihoods use the
+Woodbury forms of :mod:`fgbias.likelihood.lowrank`: one Cholesky of a fixed part per map and
+k x k problems per point for the multipoles ``l <= l_cut``, the dependence above ``l_cut``
+restored by a residual polynomial fitted on a few dense values about the posterior and
+checked on the next one; where a check fails the dense forms above are used.  They stay the
+exact reference of the tests.  ``r_curves`` of more than ``lowrank.MAX_MAPS`` maps uses the
+dense r form (one eigendecomposition shared by all maps).
+
 Numerics: Cholesky and triangular solves only, no explicit inverse.  If ``S + N`` is not
 positive definite a :class:`~fgbias.errors.FgbiasError` says so; ``regularization`` (uK_CMB^2)
 adds that much white noise to the diagonal of ``N``, only when asked.
@@ -35,9 +43,11 @@ from scipy.linalg import lapack
 
 from fgbias.errors import FgbiasError, MapError
 from fgbias.io import nside_of_length
+from fgbias.likelihood import lowrank
 from fgbias.likelihood.signal import SignalGeometry, signal_geometry
 from fgbias.likelihood.summary import CONTAINED_DLNL, LikelihoodCurve, LikelihoodSurface
 from fgbias.products import CMBCovariance
+from fgbias.progress import progress_bar
 from fgbias.spectra import CMBSpectra, scalar_tensor, tau_grid
 
 __all__ = ["PixelLikelihood", "default_r_grid", "DEFAULT_R_MAX", "DEFAULT_R_POINTS"]
@@ -75,7 +85,9 @@ def _not_pd(what: str, n: int) -> FgbiasError:
 
 def _cholesky(a: np.ndarray, what: str) -> np.ndarray:
     try:
-        return sla.cholesky(a, lower=True, overwrite_a=True, check_finite=False)
+        # a is symmetric, so a.T is the same matrix in Fortran order, which LAPACK factors in
+        # place (a C-ordered argument would be copied first: 2.6 GB at Nside 32); U^T = L
+        return sla.cholesky(a.T, lower=False, overwrite_a=True, check_finite=False).T
     except np.linalg.LinAlgError:
         raise _not_pd(what, a.shape[0]) from None
 
@@ -95,6 +107,8 @@ class _RFactor:
     logdet_a: float
     setup_s: float
 
+    method = "dense"
+
     @property
     def r_min(self) -> float:
         """Smallest r at which ``S + N`` stays positive definite (``-1/lambda_max``)."""
@@ -105,6 +119,14 @@ class _RFactor:
         """``y = V^T L^-1 m`` for data columns (n, k)."""
         z = sla.solve_triangular(self.chol, data, lower=True, check_finite=False)
         return self.vecs.T @ z
+
+    def squared_projections(self, data: np.ndarray) -> np.ndarray:
+        """``y^2`` (n, k), what :meth:`lnl` needs, for data columns (n, k)."""
+        return self.project(data) ** 2
+
+    def exact_fn(self, y2: np.ndarray) -> _RExact:
+        """ln L(r) of one map (column ``y2``), without the n x n factors."""
+        return _RExact(self, y2)
 
     def lnl(self, r: np.ndarray, y2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """ln L and the quadratic form, shape (k, r.size), for squared projections y2 (n, k)."""
@@ -148,6 +170,12 @@ class PixelLikelihood:
         ``tau -> (scalar, tensor at r = 1)``; default :func:`fgbias.spectra.scalar_tensor`.
     taus : array_like, optional
         Optical depths at which ``spectra`` can be evaluated; default the shipped grid.
+    dense : bool
+        Use the dense exact forms for r and tau (the reference) instead of the low-rank ones
+        of :mod:`fgbias.likelihood.lowrank` (default False).
+    l_cut : int, optional
+        Multipole split of the low-rank forms; default
+        :func:`fgbias.likelihood.lowrank.default_l_cut` (by cost).
 
     Notes
     -----
@@ -166,6 +194,8 @@ class PixelLikelihood:
         pixwin: bool = True,
         spectra: SpectraFn | None = None,
         taus=None,
+        dense: bool = False,
+        l_cut: int | None = None,
     ) -> None:
         t0 = time.perf_counter()
         m = np.asarray(cmb_map, dtype=np.float64)
@@ -189,6 +219,8 @@ class PixelLikelihood:
         self.lmax = lmax
         self.pixwin = bool(pixwin)
         self.regularization = reg
+        self.dense = bool(dense)
+        self.l_cut = l_cut
         self._spectra = spectra or (lambda tau: scalar_tensor(tau))
         self._taus = np.asarray(tau_grid() if taus is None else taus, dtype=float)
         self.data = np.concatenate([m[0, keep], m[1, keep]])
@@ -253,7 +285,10 @@ class PixelLikelihood:
 
         Returns arrays of length ``n_maps`` (1 for the instance's own map).
         """
-        data = self._data_matrix(maps)
+        return self._dense_at(r, tau, self._data_matrix(maps))
+
+    def _dense_at(self, r: float, tau: float, data: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Dense ``ln L`` and quadratic form at (r, tau) for data columns (n, n_maps)."""
         chol = _cholesky(self.total_covariance(r, tau), f"r={r:g}, tau={tau:g}")
         z = sla.solve_triangular(chol, data, lower=True, check_finite=False)
         quad = np.sum(z * z, axis=0)
@@ -270,10 +305,17 @@ class PixelLikelihood:
         if tau in self._rfactors:
             return self._rfactors[tau]
         fac = self._make_rfactor(tau)
-        self._rfactors = {tau: fac}  # keep one: each holds two n x n matrices
+        self._rfactors = {tau: fac}  # keep one: each holds n x n matrices
         return fac
 
-    def _make_rfactor(self, tau: float) -> _RFactor:
+    def _make_rfactor(self, tau: float):
+        if not self.dense:
+            fac = self._low_rank_rfactor(tau)
+            if fac is not None:
+                return fac
+        return self._dense_rfactor(tau)
+
+    def _dense_rfactor(self, tau: float) -> _RFactor:
         t0 = time.perf_counter()
         scalar, tensor = self._spectra(tau)
         s_scalar, s_tensor = self.geometry.covariances([(scalar.ee, scalar.bb), (tensor.ee, tensor.bb)], self.pixwin)
@@ -315,40 +357,98 @@ class PixelLikelihood:
         if int(points) < 3:
             raise FgbiasError(f"the r grid needs at least 3 points, got {points}")
         reused = self._check_tau(tau) in self._rfactors
-        fac = self.r_factor(tau)
+        with progress_bar(2 + (0 if self.dense else 3), "r likelihood", unit="step") as bar:
+            return self._r_curves(maps, r_grid, tau, points, t0, reused, bar)
+
+    def _r_curves(self, maps, r_grid, tau, points, t0, reused, bar) -> list[LikelihoodCurve]:
         data = self._data_matrix(maps)
-        y2 = fac.project(data) ** 2
+        if data.shape[1] > lowrank.MAX_MAPS and not self.dense:
+            # many maps share one dense factor, O(n) per map and r: cheaper than checked nodes
+            fac = self._cached_dense_rfactor(tau)
+        else:
+            fac = self.r_factor(tau)
+        bar.update(1)
         explicit = r_grid is not None
+        grid = None
         if explicit:
             grid = np.asarray(r_grid, dtype=float)
             if grid.ndim != 1 or grid.size < 3 or not np.all(np.isfinite(grid)) or np.any(np.diff(grid) <= 0):
                 raise FgbiasError(f"the r grid must hold >= 3 finite increasing values, got {grid.size} values")
-            if grid[0] <= fac.r_min:
-                raise FgbiasError(f"r={grid[0]:g} makes S + N not positive definite: the r grid must start "
-                                  f"above {fac.r_min:.4g}")
         t1 = time.perf_counter()
+        y2, grids, lnls, quads = self._r_grids(fac, data, grid, int(points))
+        bar.update(1)
+        residual = None
+        if fac.method == "low-rank":
+            residual = self._r_residual(fac, data, y2, grids, lnls, bar.update)
+            if not residual.converged:  # the residual is not smooth enough: exact dense forms
+                fac = self._cached_dense_rfactor(tau)
+                y2, grids, lnls, quads = self._r_grids(fac, data, grid, int(points))
+                residual = None
         curves = []
         for col in range(y2.shape[1]):
-            yc = y2[:, col:col + 1]
-            if explicit:
-                values = grid
-            else:
-                values = self._auto_r_grid(fac, yc, int(points))
-            lnl, quad = fac.lnl(values, yc)
-            exact = _RExact(fac, yc)
-            curve = LikelihoodCurve("r", values, lnl[0], quad[0], self.n, {"tau": fac.tau}, prior_min=0.0,
+            values, lnl, quad = grids[col], lnls[col], quads[col]
+            exact = fac.exact_fn(y2[:, col:col + 1])
+            if residual is not None:
+                exact = lowrank.CorrectedExact(exact, residual.lnl, col)
+                lnl = lnl + residual.lnl(values)[col]
+                quad = quad + residual.quad(values)[col]
+            curve = LikelihoodCurve("r", values, lnl, quad, self.n, {"tau": fac.tau}, prior_min=0.0,
                                     timing={}, exact=exact)
             if explicit:
                 _require_contained(curve)
             curves.append(curve)
         t_eval = time.perf_counter() - t1
         per_point = t_eval / max(1, sum(c.values.size for c in curves))
-        timing = {"setup_s": float(fac.setup_s), "setup_reused": reused,
+        info = {"method": fac.method}
+        if residual is not None:
+            info.update(l_cut=int(fac.l_cut), modes=lowrank.mode_count(fac.l_cut), fiducial=float(fac.r0),
+                        exact_at=[float(fac.r0), *residual.nodes], check_dlnl=float(residual.check_error))
+        timing = {**info, "setup_s": float(fac.setup_s), "setup_reused": reused,
                   "eval_s": float(t_eval), "per_point_s": float(per_point),
                   "total_s": float(time.perf_counter() - t0)}
         for c in curves:
             c.timing.update(timing)
         return curves
+
+    def _cached_dense_rfactor(self, tau: float) -> _RFactor:
+        tau = self._check_tau(tau)
+        key = ("dense", tau)
+        if key not in self._rfactors:
+            self._rfactors = {key: self._dense_rfactor(tau)}  # keep one: n x n matrices
+        return self._rfactors[key]
+
+    def _r_grids(self, fac, data: np.ndarray, grid: np.ndarray | None, points: int):
+        """Squared projections, then per map the grid (given or automatic), ln L and quadratic form."""
+        if grid is not None and grid[0] <= fac.r_min:
+            raise FgbiasError(f"r={grid[0]:g} makes S + N not positive definite: the r grid must start "
+                              f"above {fac.r_min:.4g}")
+        y2 = fac.squared_projections(data)
+        grids, lnls, quads = [], [], []
+        for col in range(y2.shape[1]):
+            yc = y2[:, col:col + 1]
+            values = grid if grid is not None else self._auto_r_grid(fac, yc, points)
+            lnl, quad = fac.lnl(values, yc)
+            grids.append(values)
+            lnls.append(lnl[0])
+            quads.append(quad[0])
+        return y2, grids, lnls, quads
+
+    def _r_residual(self, fac, data: np.ndarray, y2: np.ndarray, grids, lnls, progress) -> lowrank.ResidualFit:
+        """The truncation residual of the low-rank r form, fitted and checked on dense values."""
+        lo, hi = math.inf, -math.inf
+        for values, lnl in zip(grids, lnls):
+            pos = values >= 0
+            mean, sd = lowrank.moments(values[pos], lnl[pos])
+            lo, hi = min(lo, mean - lowrank.RANGE_SIGMA * sd), max(hi, mean + lowrank.RANGE_SIGMA * sd)
+        lo = max(lo, 0.5 * fac.r_min)  # S + N stays positive definite
+
+        def diff(x: float) -> np.ndarray:
+            e_lnl, e_quad = self._dense_at(x, fac.tau, data)
+            a_lnl, a_quad = fac.lnl(np.array([x]), y2)
+            progress(1)
+            return np.stack([e_lnl - a_lnl[:, 0], e_quad - a_quad[:, 0]], axis=1)
+
+        return lowrank.fit_residual(fac.r0, lo, hi, diff)
 
     def _auto_r_grid(self, fac: _RFactor, y2: np.ndarray, points: int) -> np.ndarray:
         r_max, base = DEFAULT_R_MAX, points
@@ -398,6 +498,24 @@ class PixelLikelihood:
         for tau in taus:
             s, t = self._spectra(float(tau))
             spectra.append((s.ee + r * t.ee, s.bb + r * t.bb))
+        info: dict = {"method": "dense"}
+        with progress_bar(taus.size, "tau likelihood", unit="tau") as bar:
+            if self.dense:
+                lnl, quad = self._dense_tau(data, taus, spectra, r, bar.update)
+            else:
+                lnl, quad, info = self._low_rank_tau(data, taus, spectra, r, bar.update)
+        total = time.perf_counter() - t0
+        timing = {**info, "setup_s": 0.0, "eval_s": float(total), "per_point_s": float(total / taus.size),
+                  "total_s": float(total)}
+        curves = [LikelihoodCurve("tau", taus, lnl[k], quad[k], self.n, {"r": r}, timing=dict(timing))
+                  for k in range(data.shape[1])]
+        if explicit:
+            for c in curves:
+                _require_contained(c)
+        return curves
+
+    def _dense_tau(self, data, taus, spectra, r, progress) -> tuple[np.ndarray, np.ndarray]:
+        """One Cholesky of ``S(tau) + N`` per tau (the exact reference)."""
         lnl = np.empty((data.shape[1], taus.size))
         quad = np.empty_like(lnl)
         for i, s in enumerate(self.geometry.covariances(spectra, self.pixwin, reuse=True)):
@@ -405,14 +523,69 @@ class PixelLikelihood:
             z = sla.solve_triangular(chol, data, lower=True, check_finite=False)
             quad[:, i] = np.sum(z * z, axis=0)
             lnl[:, i] = -0.5 * (quad[:, i] + _logdet(chol) + self.n * _LN2PI)
-        total = time.perf_counter() - t0
-        timing = {"setup_s": 0.0, "eval_s": float(total), "per_point_s": float(total / taus.size), "total_s": float(total)}
-        curves = [LikelihoodCurve("tau", taus, lnl[k], quad[k], self.n, {"r": r}, timing=dict(timing))
-                  for k in range(data.shape[1])]
-        if explicit:
-            for c in curves:
-                _require_contained(c)
-        return curves
+            progress(1)
+        return lnl, quad
+
+    # --- low-rank forms (fgbias.likelihood.lowrank) --------------------------------------------
+    def _window2(self) -> np.ndarray:
+        from fgbias.likelihood.signal import _window2
+
+        return _window2(self.nside, self.geometry.lmax, self.pixwin)
+
+    def _l_cut(self) -> int:
+        return lowrank.default_l_cut(self.n, self.geometry.lmax) if self.l_cut is None else int(self.l_cut)
+
+    def _low_rank_tau(self, data, taus, spectra, r, progress):
+        """The tau likelihood by Woodbury about ``tau_0`` plus the checked residual polynomial
+        (:mod:`~fgbias.likelihood.lowrank`); dense for a short grid or when a check fails."""
+        i0 = int(np.argmin(np.abs(taus - lowrank.TAU_FIDUCIAL)))
+        l_cut = self._l_cut()
+        if taus.size <= 8 or l_cut >= self.geometry.lmax:
+            return (*self._dense_tau(data, taus, spectra, r, progress), {"method": "dense"})
+        ref = spectra[i0]
+        basis = lowrank.harmonic_basis(self.nside, self.pixels, l_cut)
+        high = (lowrank._truncate(ref[0], l_cut, True), lowrank._truncate(ref[1], l_cut, True))
+        fixed = self._add_noise(self.geometry.covariance(*high, self.pixwin))
+        w2 = self._window2()
+        d = [basis.variances(ee, bb, w2) for ee, bb in spectra]
+        lnl, quad = lowrank.low_rank_tau(fixed, basis, d, data, _not_pd, progress)
+        del fixed
+        # the truncation residual, fitted and checked on dense values about the posterior
+        lo, hi = math.inf, -math.inf
+        for row in lnl:
+            mean, sd = lowrank.moments(taus, row)
+            lo, hi = min(lo, mean - lowrank.RANGE_SIGMA * sd), max(hi, mean + lowrank.RANGE_SIGMA * sd)
+        index = {float(t): j for j, t in enumerate(taus)}
+
+        def snap(x: float) -> float:
+            return float(taus[int(np.argmin(np.abs(taus - x)))])
+
+        def diff(x: float) -> np.ndarray:
+            j = index[x]
+            e_lnl, e_quad = self._dense_at(r, x, data)
+            progress(0)
+            return np.stack([e_lnl - lnl[:, j], e_quad - quad[:, j]], axis=1)
+
+        fit = lowrank.fit_residual(float(taus[i0]), lo, hi, diff, snap=snap)
+        if not fit.converged:  # the residual is not smooth enough: exact dense forms
+            return (*self._dense_tau(data, taus, spectra, r, progress), {"method": "dense"})
+        info = {"method": "low-rank", "l_cut": int(l_cut), "modes": int(basis.k), "fiducial": float(taus[i0]),
+                "exact_at": [float(taus[i0]), *fit.nodes], "check_dlnl": float(fit.check_error)}
+        return lnl + fit.lnl(taus), quad + fit.quad(taus), info
+
+    def _low_rank_rfactor(self, tau: float):
+        """The low-rank r factor at ``tau`` about ``r_0`` (no residual yet), or None."""
+        t0 = time.perf_counter()
+        l_cut = self._l_cut()
+        if l_cut >= self.geometry.lmax:
+            return None
+        scalar, tensor = self._spectra(tau)
+        r0 = lowrank.R_FIDUCIAL
+        basis = lowrank.harmonic_basis(self.nside, self.pixels, l_cut)
+        fixed = self.geometry.covariance(scalar.ee + r0 * lowrank._truncate(tensor.ee, l_cut, True),
+                                         scalar.bb + r0 * lowrank._truncate(tensor.bb, l_cut, True), self.pixwin)
+        ct = basis.variances(tensor.ee, tensor.bb, self._window2())
+        return lowrank.low_rank_r_factor(self._add_noise(fixed), basis, ct, tau, r0, _not_pd, t0)
 
     # --- r and tau ---------------------------------------------------------------------------
     def r_tau_surface(self, r_grid=None, tau_grid=None) -> LikelihoodSurface:
@@ -455,7 +628,14 @@ class PixelLikelihood:
         y = self.data[:, None]
         for i, tau in enumerate(taus):
             fac = self._make_rfactor(float(tau))
-            lnl[i] = fac.lnl(r_grid, fac.project(y) ** 2)[0][0]
+            lnl[i] = fac.lnl(r_grid, fac.squared_projections(y))[0][0]
+            if fac.method == "low-rank":
+                fit = self._r_residual(fac, y, fac.squared_projections(y), [r_grid], [lnl[i]], lambda k: None)
+                if fit.converged:
+                    lnl[i] += fit.lnl(r_grid)[0]
+                else:
+                    fac = self._dense_rfactor(float(tau))
+                    lnl[i] = fac.lnl(r_grid, fac.squared_projections(y))[0][0]
             del fac
         total = time.perf_counter() - t0
         surf = LikelihoodSurface(r_grid, taus, lnl, self.n,
