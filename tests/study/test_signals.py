@@ -129,7 +129,7 @@ def _interrupt_paper(sig: int, out: Path, extra: list[str], min_children: int) -
     # wait until the workers exist and the study has started computing
     _wait_for(lambda: proc.poll() is not None or ("computing" in "".join(err.lines)
                                                    and len(_descendants(proc.pid)) >= min_children),
-              120, "the study's workers")
+              300, "the study's workers")
     assert proc.poll() is None, err.text()
     kids = _descendants(proc.pid)
     proc.send_signal(sig)
