@@ -84,16 +84,12 @@ def _not_pd(what: str, n: int) -> FgbiasError:
 
 
 def _cholesky(a: np.ndarray, what: str) -> np.ndarray:
-    try:
-        # a is symmetric, so a.T is the same matrix in Fortran order, which LAPACK factors in
-        # place (a C-ordered argument would be copied first: 2.6 GB at Nside 32); U^T = L
-        return sla.cholesky(a.T, lower=False, overwrite_a=True, check_finite=False).T
-    except np.linalg.LinAlgError:
-        raise _not_pd(what, a.shape[0]) from None
+    """In-place lower Cholesky factor (:func:`fgbias.likelihood.lowrank._cholesky`) with this
+    module's not-positive-definite message."""
+    return lowrank._cholesky(a, what, _not_pd)
 
 
-def _logdet(chol: np.ndarray) -> float:
-    return 2.0 * float(np.sum(np.log(np.diag(chol))))
+_logdet = lowrank._logdet
 
 
 @dataclass(frozen=True, eq=False)

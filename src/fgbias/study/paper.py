@@ -365,8 +365,11 @@ def validate_config(cfg: StudyConfig) -> None:
         raise ConfigError(f"--seed must be a non-negative integer, got {cfg.seed}")
     if cfg.sampler not in ("exact", "gibbs"):
         raise ConfigError(f"unknown sampler {cfg.sampler!r}: choose exact or gibbs")
-    if not isinstance(cfg.samples, int) or cfg.samples < 1:
-        raise ConfigError(f"the number of samples must be a positive integer, got {cfg.samples}")
+    # the exact sampler's moments need no draws (0 is allowed, as in `fgbias separate`); Gibbs needs iterations
+    least = 0 if cfg.sampler == "exact" else 1
+    if isinstance(cfg.samples, bool) or not isinstance(cfg.samples, int) or cfg.samples < least:
+        raise ConfigError(f"the number of samples must be an integer >= {least} for the {cfg.sampler} sampler, "
+                          f"got {cfg.samples}")
     if not cfg.cases:
         raise ConfigError("no case to run: --cases is empty")
     check_nside(cfg.nside, 4, 64)
