@@ -197,12 +197,14 @@ def test_maps_in_the_wrong_unit_are_an_error(sim4, tmp_path, capsys):
 def test_covariance_without_unit(sep4, tmp_path, capsys):
     sep = tmp_path / "sep"
     shutil.copytree(sep4, sep)
-    with h5py.File(sep / "cmb_cov.h5", "a") as h5:
-        del h5.attrs["unit"]
-    code, err = _run(["likelihood", sep, "--param", "tau", "--out", tmp_path / "L"], capsys)
-    assert code == 2
-    _one_line_error(err, "cmb_cov.h5", "no unit")
-    assert not (tmp_path / "L").exists()
+    for name in ("cmb_cov.h5", "cmb_cov_response.h5"):  # every hand-off's covariance
+        with h5py.File(sep / name, "a") as h5:
+            del h5.attrs["unit"]
+    for args, name in (([], "cmb_cov_response.h5"), (["--noise", "marginal"], "cmb_cov.h5")):
+        code, err = _run(["likelihood", sep, "--param", "tau", "--out", tmp_path / "L", *args], capsys)
+        assert code == 2
+        _one_line_error(err, name, "no unit")
+        assert not (tmp_path / "L").exists()
 
 
 # --------------------------------------------------------------------------- --out checked first, --overwrite

@@ -40,7 +40,7 @@ def test_first_screen_says_what_was_run(subset_run):
     assert f"Nside (maps) {cfg.nside}" in head
     assert f"Realizations {cfg.realizations} (seed {cfg.seed})" in head
     assert f"Sampler {cfg.sampler}, {cfg.samples} samples" in head
-    assert "Hand-off to the likelihood marginal" in head  # no `noise` key in this study's config
+    assert f"Hand-off to the likelihood {cfg.noise[0]}" in head
     assert "QUICK" in head and f"Quick run at Nside {cfg.nside}" in head
     wall = res["timings"]["total_wall_s"]
     assert re.search(r"Wall time of this run \d+ s", head) and wall > 0
