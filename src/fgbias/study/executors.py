@@ -308,8 +308,48 @@ def _init_local_worker(blas_threads: int | None, parent_pid: int | None = None) 
     # so that the user sees one line instead of one traceback per worker.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)  # the driver's SIGTERM ends a worker at once
+    # a worker spawned inside _signals_deferred inherits the blocked mask: lift it
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
     if parent_pid is not None:
         end_with_parent(parent_pid)
+
+
+@contextlib.contextmanager
+def _signals_deferred() -> Iterator[None]:
+    """SIGINT and SIGTERM held back (delivered right after) while a task is submitted.
+
+    A process pool spawns its workers inside ``submit``; an interrupt raised half-way through
+    a spawn closes the pipe the new worker is reading its start-up data from, and that worker
+    prints a traceback of its own after the driver's one line.  Blocking the two signals for
+    the few milliseconds of a submit moves the interrupt to just after it.
+    """
+    import signal
+
+    sigs = {signal.SIGINT, signal.SIGTERM}
+    try:
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+    except (AttributeError, OSError, ValueError):  # pragma: no cover - no POSIX signal masks
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def _forget_wakeup(pool: cf.ProcessPoolExecutor) -> None:
+    """Keep the interpreter's exit hook away from a pool whose workers were terminated.
+
+    On Python 3.11, ``concurrent.futures``' atexit hook writes to the wake-up pipe of every
+    pool's manager thread; after a terminated pool's manager has closed that pipe the write
+    fails and a traceback follows the one-line interrupt message.  The manager thread ends by
+    itself once it sees the dead workers, so dropping it from the hook's table loses nothing.
+    """
+    import concurrent.futures.process as cfp
+
+    thread = getattr(pool, "_executor_manager_thread", None)
+    with contextlib.suppress(AttributeError, TypeError, KeyError):
+        cfp._threads_wakeups.pop(thread, None)
 
 
 def _terminate_pool(pool: cf.ProcessPoolExecutor, grace_s: float = 3.0) -> None:
@@ -372,6 +412,8 @@ def _open_executor(
             if not ok:  # interrupted (or a bug in the driver): stop the workers, do not wait for them
                 _terminate_pool(pool)
             pool.shutdown(wait=ok, cancel_futures=True)
+            if not ok:
+                _forget_wakeup(pool)
     elif kind == "dask":
         try:
             import distributed
@@ -592,10 +634,11 @@ def _compute(
             while failure is None and ready and len(running) < capacity:
                 t = todo[heapq.heappop(ready)]
                 inputs = {d: str(results[d].path) for d in t.deps}
-                fut = ex.submit(
-                    execute_task, t.func, t.params, inputs, str(cache.root), t.key, t.name, blas_threads=blas_threads,
-                    parent_pid=parent_pid,
-                )
+                with _signals_deferred():
+                    fut = ex.submit(
+                        execute_task, t.func, t.params, inputs, str(cache.root), t.key, t.name,
+                        blas_threads=blas_threads, parent_pid=parent_pid,
+                    )
                 running[fut] = t
             if not running:
                 break
