@@ -190,6 +190,24 @@ def _log_prior_grid(sm: SeparationModel, nodes: list[np.ndarray]) -> np.ndarray:
     return np.asarray(lp)
 
 
+def conditional_on_nodes(sm: SeparationModel, data: UnitData, lo: np.ndarray, hi: np.ndarray, n: int):
+    """The amplitude posterior and the log posterior of the spectral parameters on a batch's grids.
+
+    Returns ``(cols, cond, chi2_e, lnp)``: the mixing-matrix columns with their grid axes
+    (:func:`fgbias.separation.linalg._full`), the :class:`~fgbias.separation.linalg.Conditional`,
+    the per-element ``chi2_min`` and ``lnp`` (U, n, ..., n), ``-inf`` where ``A^T N^-1 A`` is singular.
+    """
+    u, dim = lo.shape
+    nodes = G.axis_nodes(lo, hi, n)
+    cols = [linalg._full(c, dim) for c in sm.columns(nodes)]
+    cond = linalg.Conditional(cols, data.wT, data.wdT, data.dwd, data.sum_ln_w, rank=dim)
+    chi2_e = cond.chi2_min()
+    lnp = np.broadcast_to(cond.log_like_elements(chi2_e).sum(axis=-1) + _log_prior_grid(sm, nodes), (u,) + (n,) * dim)
+    # a singular A^T N^-1 A (NaN, or +inf from ln|M| = -inf) has no posterior density
+    lnp = np.where(np.isfinite(lnp), lnp, -np.inf)
+    return cols, cond, chi2_e, lnp
+
+
 def evaluate_nodes(sm: SeparationModel, data: UnitData, lo: np.ndarray, hi: np.ndarray, n: int) -> dict:
     """Everything the quadrature needs at the nodes of the tensor grids of a batch of units.
 
@@ -198,13 +216,8 @@ def evaluate_nodes(sm: SeparationModel, data: UnitData, lo: np.ndarray, hi: np.n
     unit's ``chi2_min``, and the box ``lo``, ``hi`` and ``n``.
     """
     u, dim = lo.shape
-    nodes = G.axis_nodes(lo, hi, n)
-    cond = linalg.Conditional(sm.columns(nodes), data.wT, data.wdT, data.dwd, data.sum_ln_w, rank=dim)
     shape = (u,) + (n,) * dim
-    chi2_e = cond.chi2_min()
-    lnp = np.broadcast_to(cond.log_like_elements(chi2_e).sum(axis=-1) + _log_prior_grid(sm, nodes), shape)
-    # a singular A^T N^-1 A (NaN, or +inf from ln|M| = -inf) has no posterior density
-    lnp = np.where(np.isfinite(lnp), lnp, -np.inf)
+    _, cond, chi2_e, lnp = conditional_on_nodes(sm, data, lo, hi, n)
     cm = cond.cmb_mean()
     cv = cond.cmb_var()
     return {"lnp": lnp, "cm": np.broadcast_to(cm, shape + cm.shape[-1:]),

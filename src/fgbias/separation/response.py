@@ -69,14 +69,10 @@ def _unit_response(sm: SeparationModel, data, lo: np.ndarray, hi: np.ndarray, n:
     """Posterior mean (U, P), response covariance (U, P, P) and posterior-mean model sky (U, P, C)
     of one batch of units on their grids."""
     u, dim = lo.shape
-    nodes = G.axis_nodes(lo, hi, n)
-    cols = [linalg._full(c, dim) for c in sm.columns(nodes)]
-    cond = linalg.Conditional(cols, data.wT, data.wdT, data.dwd, data.sum_ln_w, rank=dim)
-    from fgbias.separation.exact import _log_prior_grid
+    from fgbias.separation.exact import conditional_on_nodes
 
     shape = (u,) + (n,) * dim
-    lnp = np.broadcast_to(cond.log_like_elements().sum(axis=-1) + _log_prior_grid(sm, nodes), shape)
-    lnp = np.where(np.isfinite(lnp), lnp, -np.inf)
+    cols, cond, _, lnp = conditional_on_nodes(sm, data, lo, hi, n)
     p, _ = G.normalized_weights(lnp, G.log_trapezoid_weights(lo, hi, n))  # (U, Gn)
     ok = p > 0
     k = cond.k
