@@ -194,6 +194,63 @@ def test_residual_polynomial_and_its_checked_fit():
     assert not fit.converged
 
 
+def test_the_check_covers_the_whole_range_and_the_continuation_is_linear():
+    # anchor x0 = 0.3 on [0, 1]; nodes come at 0.5, 0, 1, then 0.25, close to the anchor, where
+    # the node polynomial is 10x smaller than its maximum on the range.  The polynomial through
+    # the anchor and the first three nodes predicts this quintic residual at 0.25 within the
+    # check, while the polynomial through all five points is off by 0.036 elsewhere: a one-point
+    # check stopped there (the Nside-16 r likelihood was off by 0.005 that way)
+    def quintic(x):
+        return (x - 0.3) * x * (x - 0.5) * (x - 0.9) * (x - 0.7)
+
+    def interpolant(nodes):
+        return np.polyfit(nodes, [amp * quintic(x) for x in nodes], len(nodes) - 1)
+
+    xs = np.linspace(0.0, 1.0, 201)
+    amp = 1.0
+    four = interpolant([0.3, 0.5, 0.0, 1.0])
+    amp = 0.002 / abs(np.polyval(four, 0.25) - quintic(0.25))
+    one_point = abs(np.polyval(interpolant([0.3, 0.5, 0.0, 1.0]), 0.25) - amp * quintic(0.25))
+    wrong = np.max(np.abs(np.polyval(interpolant([0.3, 0.5, 0.0, 1.0, 0.25]), xs) - amp * quintic(xs)))
+    limit = lowrank.CHECK_FRACTION * lowrank.DLNL_TOLERANCE
+    assert one_point < limit < wrong
+
+    fit = lowrank.fit_residual(0.3, 0.0, 1.0, lambda x: np.array([[amp * quintic(x), 0.0]]))
+    assert fit.converged and len(fit.nodes) > 4
+    assert np.max(np.abs(fit.lnl(xs)[0] - amp * quintic(xs))) < 1e-9
+    # beyond the outermost nodes the residual continues with the edge's value and slope
+    quad = lowrank.fit_residual(0.0, 0.0, 0.2, lambda x: np.array([[3 * x - 4 * x**2, 0.0]]))
+    assert quad.converged
+    edge = 3 * 0.2 - 4 * 0.04
+    slope = 3 - 8 * 0.2
+    assert np.allclose(quad.lnl(np.array([0.2, 0.5]))[0], [edge, edge + slope * 0.3])
+
+
+def test_fit_range_covers_the_skewed_likelihood_region():
+    # a skewed r likelihood: its ln L >= max - 4.5 region reaches beyond mean + 3.5 sigma
+    r = np.linspace(0.0, 1.0, 2001)
+    lnl = -0.5 * ((np.sqrt(r) - np.sqrt(0.09)) / 0.06) ** 2
+    lo, hi = lowrank.fit_range(r, lnl)
+    mean, sd = lowrank.moments(r, lnl)
+    assert hi > mean + lowrank.RANGE_SIGMA * sd
+    inside = r[lnl >= lnl.max() - 4.5]
+    assert lo <= inside.min() and hi >= inside.max()
+
+
+def test_nside16_bench_map_within_the_issue_bounds():
+    # the benchmark's problem (Nside 16, the 74% mask, n = 4546): the bound of the issue holds on
+    # the likelihood's whole 3-sigma region, which at input r = 0.1 reaches past mean + 3.5 sigma
+    from fgbias.likelihood.bench import _errors, _problem
+
+    m, cov, mask = _problem(16)
+    fast = PixelLikelihood(m, cov, mask).r_curve(tau=0.1)
+    dense = PixelLikelihood(m, cov, mask, dense=True).r_curve(tau=0.1)
+    assert fast.timing["method"] == "low-rank"
+    err = _errors(fast, dense)
+    assert err["max_abs_dlnl_3sigma"] <= lowrank.DLNL_TOLERANCE, err
+    assert abs(err["sigma_rel_change"]) <= 0.01 and abs(err["mean_shift_sigma"]) <= 0.01, err
+
+
 def test_likelihoods_print_nothing_off_a_terminal(geometry, capsys):
     # the progress bars (fgbias.progress) appear only when stderr is a terminal
     m = white_noise_ensemble(NSIDE, 0.1, 0.42, 1, seed=3)[0]

@@ -49,18 +49,26 @@ was dropped is a sum of many weak, nearly linear modes.  So:
    (``l_cut = 22``, k = 1050 at Nside 16 with the 74% mask; 11 at Nside 8); the reionization
    bump (l < 10) and the strongly nonlinear low-l B modes are always inside.
 2. ``R`` is fitted by a polynomial in ``theta - theta_0`` (zero at ``theta_0``, where it is
-   exact) through dense values (one Cholesky of ``S + N`` each) at nested points of the
-   posterior's +-3.5 sigma range (:data:`NODE_FRACTIONS`): the middle, the ends, then the
-   quarter points.
-3. Criterion: every new dense value is first predicted by the current polynomial; the fit is
-   accepted when the prediction is within ``CHECK_FRACTION x 0.01 = 0.003`` in ln L
-   (:func:`fit_residual`).  If the nodes run out first, the dense forms are used instead
+   exact) through dense values (one Cholesky of ``S + N`` each) at nested points of the fit
+   range (:data:`NODE_FRACTIONS`): the middle, the ends, then the quarter points.  The fit
+   range (:func:`fit_range`) is the union of the posterior's +-3.5 sigma and the region where
+   the low-rank ln L is within :data:`RANGE_DLNL` = 6 of its maximum: a skewed r likelihood
+   (ML 0.085, sigma 0.045 at input 0.1) has its ``ln L >= max - 4.5`` region, where the
+   acceptance bound is stated, reaching 0.28 while mean + 3.5 sigma is 0.26, and a polynomial
+   of degree 7 fitted on the shorter range was off by 0.2 in ln L at 0.28 (and by 8 at 0.4).
+   Outside the range the residual is continued linearly from the edge (value and slope), never
+   by the polynomial's own extrapolation.
+3. Criterion: after each new dense value the polynomial is refitted; the fit is accepted when
+   the new node moved it by at most ``CHECK_FRACTION x 0.01 = 0.003`` in ln L anywhere on the
+   range (:func:`fit_residual`; at the node itself this is the previous polynomial's
+   prediction error, which alone was not enough: a one-point check passed while the fit was
+   off by 0.005 elsewhere).  If the nodes run out first, the dense forms are used instead
    (the caller's fallback), so the result is either checked or exact.
 
 The curve is then exact (to round-off) at ``theta_0`` and the nodes, and within the check
 elsewhere in the range; the tests and ``fgbias bench`` compare it with the dense path over the
 3-sigma range (|Delta ln L| <= 0.01, sigma within 1%).  Outside the range the posterior weight
-is below e^-6 and the curve is the low-rank form plus the polynomial's extrapolation.
+is below e^-6 and the curve is the low-rank form plus the residual's linear continuation.
 
 Numerics: Cholesky, triangular solves and symmetric eigendecompositions only, no explicit
 inverse.  All quantities in uK_CMB (maps) and uK_CMB^2 (covariances, spectra).
@@ -400,12 +408,31 @@ def moments(values: np.ndarray, lnl: np.ndarray) -> tuple[float, float]:
 
 #: Where the exact values are taken, as fractions of the posterior's 3-sigma range: nested, so
 #: that each new value first checks the current polynomial and then joins it.
-NODE_FRACTIONS = (0.5, 0.0, 1.0, 0.25, 0.75, 0.125, 0.875)
-#: A check passes when the polynomial predicts the exact value within CHECK_FRACTION x tolerance.
+NODE_FRACTIONS = (0.5, 0.0, 1.0, 0.25, 0.75, 0.125, 0.875, 0.375, 0.625)
+#: A check passes when adding a node moves the polynomial by at most CHECK_FRACTION x
+#: tolerance anywhere on CHECK_POINTS points of the range (at the node itself that is the
+#: previous polynomial's prediction error).
 CHECK_FRACTION = 0.3
+CHECK_POINTS = 201
 #: Half-width, in posterior sigma, of the range on which the residual is fitted and checked
 #: (a little beyond the 3-sigma range the acceptance bound is stated for).
 RANGE_SIGMA = 3.5
+#: The fit range also covers where the (uncorrected) low-rank ln L is within this of its
+#: maximum: the acceptance region is ln L >= max - 4.5, and the margin absorbs the residual.
+RANGE_DLNL = 6.0
+
+
+def fit_range(values: np.ndarray, lnl: np.ndarray) -> tuple[float, float]:
+    """The range on which a residual is fitted: posterior mean +- RANGE_SIGMA sigma, widened to
+    every ``values`` whose ``lnl`` is within RANGE_DLNL of the maximum.
+
+    ``values`` are the points the posterior lives on (r >= 0 for r); returns ``(lo, hi)``.
+    """
+    v = np.asarray(values, dtype=float)
+    f = np.where(np.isfinite(lnl), lnl, -np.inf)
+    mean, sd = moments(v, f)
+    near = v[f >= np.max(f) - RANGE_DLNL]
+    return min(mean - RANGE_SIGMA * sd, float(near.min())), max(mean + RANGE_SIGMA * sd, float(near.max()))
 
 
 @dataclass(frozen=True)
@@ -452,6 +479,7 @@ def fit_residual(
     """
     span = max(hi - lo, 1e-12)
     anchored = lo - 0.5 * span <= x0 <= hi + 0.5 * span
+    check_x = np.linspace(lo, hi, CHECK_POINTS)
     nodes: list[float] = []
     values: list[np.ndarray] = []
     fit = None
@@ -465,18 +493,25 @@ def fit_residual(
         if any(abs(x - y) < 1e-12 for y in nodes) or (anchored and abs(x - x0) < 1e-12):
             continue
         val = np.asarray(exact_minus_low_rank(x), dtype=float)  # (n_maps, 2)
-        if fit is not None:
-            err = float(np.max(np.abs(fit[0](np.array([x]))[:, 0] - val[:, 0])))
         nodes.append(x)
         values.append(val)
         if len(nodes) >= 2:
             res = np.stack(values, axis=1)  # (n_maps, P, 2)
-            fit = (PolynomialResidual.fit(x0, tuple(nodes), res[:, :, 0], anchored),
+            new = (PolynomialResidual.fit(x0, tuple(nodes), res[:, :, 0], anchored),
                    PolynomialResidual.fit(x0, tuple(nodes), res[:, :, 1], anchored))
+            if fit is not None:
+                # how much the new node moved the polynomial anywhere in the range: at the
+                # node itself this is the old polynomial's prediction error, and a one-point
+                # check alone passed while the fit was off by 0.005 elsewhere
+                err = float(np.max(np.abs(new[0](check_x) - fit[0](check_x))))
+            fit = new
         if err <= CHECK_FRACTION * tolerance:
             break
     if fit is None:  # pragma: no cover - at least two nodes exist on any grid we accept
         raise FgbiasError("too few points to fit the low-rank residual")
+    # beyond the outermost nodes (and the anchor) the residual continues linearly
+    ends = [*nodes, x0] if anchored else nodes
+    fit = tuple(f.bounded(min(ends), max(ends)) for f in fit)
     return ResidualFit(fit[0], fit[1], tuple(nodes), err, err <= CHECK_FRACTION * tolerance)
 
 
@@ -492,6 +527,14 @@ class PolynomialResidual:
     x0: float
     coef: np.ndarray  # (n_maps, P)
     first_power: int = 1
+    #: Outside [lo, hi] the polynomial is continued linearly (value and slope at the edge): a
+    #: degree-P polynomial's own extrapolation grows without bound.
+    lo: float = -math.inf
+    hi: float = math.inf
+
+    def bounded(self, lo: float, hi: float) -> PolynomialResidual:
+        """The same polynomial on ``[lo, hi]``, linear outside."""
+        return PolynomialResidual(self.x0, self.coef, self.first_power, float(lo), float(hi))
 
     @classmethod
     def fit(cls, x0: float, nodes: tuple[float, ...], residuals: np.ndarray, anchored: bool = True) -> PolynomialResidual:
@@ -504,12 +547,21 @@ class PolynomialResidual:
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """Shape (n_maps, x.size)."""
-        d = np.atleast_1d(np.asarray(x, dtype=float)) - self.x0
+        x = np.atleast_1d(np.asarray(x, dtype=float))
+        xc = np.clip(x, self.lo, self.hi)
+        d = xc - self.x0
         p = np.arange(self.first_power, self.first_power + self.coef.shape[1])
-        return self.coef @ (d[None, :] ** p[:, None])
+        value = self.coef @ (d[None, :] ** p[:, None])
+        out = x - xc
+        if np.any(out != 0):
+            # d/dx of sum c_p d^p is sum p c_p d^(p-1); p = 0 contributes nothing
+            with np.errstate(divide="ignore", invalid="ignore"):
+                dpow = np.where(p[:, None] >= 1, d[None, :] ** np.maximum(p - 1, 0)[:, None], 0.0)
+            value = value + (self.coef @ (p[:, None] * dpow)) * out[None, :]
+        return value
 
     def row(self, col: int) -> PolynomialResidual:
-        return PolynomialResidual(self.x0, self.coef[col:col + 1], self.first_power)
+        return PolynomialResidual(self.x0, self.coef[col:col + 1], self.first_power, self.lo, self.hi)
 
 
 class CorrectedExact:

@@ -434,9 +434,13 @@ class PixelLikelihood:
         lo, hi = math.inf, -math.inf
         for values, lnl in zip(grids, lnls):
             pos = values >= 0
-            mean, sd = lowrank.moments(values[pos], lnl[pos])
-            lo, hi = min(lo, mean - lowrank.RANGE_SIGMA * sd), max(hi, mean + lowrank.RANGE_SIGMA * sd)
-        lo = max(lo, 0.5 * fac.r_min)  # S + N stays positive definite
+            a, b = lowrank.fit_range(values[pos], lnl[pos])
+            lo, hi = min(lo, a), max(hi, b)
+        # S + N stays positive definite down to r_min, but near it the dense and low-rank
+        # ln det both have a log singularity, at slightly different r, and the residual stops
+        # being polynomial (a degree-8 fit on [-0.02, 0.35] misses by 2e-3 at Nside 16, on
+        # [-0.006, 0.35] by 5e-5): nodes stay above r_min / 4, the continuation is linear below
+        lo = max(lo, 0.25 * fac.r_min)
 
         def diff(x: float) -> np.ndarray:
             e_lnl, e_quad = self._dense_at(x, fac.tau, data)
@@ -549,8 +553,8 @@ class PixelLikelihood:
         # the truncation residual, fitted and checked on dense values about the posterior
         lo, hi = math.inf, -math.inf
         for row in lnl:
-            mean, sd = lowrank.moments(taus, row)
-            lo, hi = min(lo, mean - lowrank.RANGE_SIGMA * sd), max(hi, mean + lowrank.RANGE_SIGMA * sd)
+            a, b = lowrank.fit_range(taus, row)
+            lo, hi = min(lo, a), max(hi, b)
         index = {float(t): j for j, t in enumerate(taus)}
 
         def snap(x: float) -> float:
