@@ -193,3 +193,12 @@ def test_realizations_average_and_standard_error(tmp_path):
     per = [(summ[("C", 0.1, k)]["mean"] - summ[("1", 0.1, k)]["mean"]) / summ[("C", 0.1, k)]["sigma"] for k in range(3)]
     assert row["r_bias_sigma"] == pytest.approx(sum(per) / 3, rel=1e-12)
     assert rows[("1", 0.1)]["r_bias_sigma"] is None
+    # the realization scatter of the posterior mean (and of tau's) as a standard error of the row's mean
+    import numpy as np
+
+    means = [summ[("C", 0.1, k)]["mean"] for k in range(3)]
+    assert row["r_mean_se"] == pytest.approx(np.std(means, ddof=1) / np.sqrt(3), rel=1e-12)
+    taus = [cache.load(c.like_tau.key).summary["mean"] for c in cells if (c.case, c.r) == ("C", 0.1)]
+    assert row["tau_mean_se"] == pytest.approx(np.std(taus, ddof=1) / np.sqrt(3), rel=1e-12)
+    dets = [summ[("C", 0.0, k)]["detection_sigma"] > 1.0 for k in range(3)]
+    assert rows[("C", 0.0)]["r_detached_fraction"] == pytest.approx(np.mean(dets))

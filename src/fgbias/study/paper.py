@@ -192,8 +192,10 @@ def _r_columns(per: list[dict], base: list[dict] | None) -> dict:
     def avg(key: str) -> float:
         return float(np.mean([s[key] for s in per]))
 
-    return {"r_mean": avg("mean"), "r_sigma": avg("sigma"), "r_upper95": avg("upper95"), "r_ml": avg("ml"),
+    return {"r_mean": avg("mean"), "r_mean_se": _se([s["mean"] for s in per]), "r_sigma": avg("sigma"),
+            "r_upper95": avg("upper95"), "r_ml": avg("ml"),
             "r_detection_sigma": avg("detection_sigma"),
+            "r_detached_fraction": float(np.mean([s["detection_sigma"] > 1.0 for s in per])),
             # detached: zero outside the 1-sigma likelihood-ratio interval, L(0) < exp(-1/2) L_max
             "r_detached": bool(np.mean([s["detection_sigma"] > 1.0 for s in per]) >= 0.5),
             "r_bias_sigma": float(np.mean(rb)) if rb else None, "r_bias_sigma_se": _se(rb)}
@@ -227,6 +229,7 @@ def aggregate(cfg: StudyConfig, cells: list[CellTasks], results: dict) -> list[d
             row = {"case": cid, "name": case.name, "category": case.category, "baseline": base, "r_input": r,
                    "noise": cfg.noise[0], **by_noise[cfg.noise[0]],
                    "tau_mean": float(np.mean([s["mean"] for s in tau])) if tau else None,
+                   "tau_mean_se": _se([s["mean"] for s in tau]) if tau else None,
                    "tau_sigma": float(np.mean([s["sigma"] for s in tau])) if tau else None,
                    "tau_bias_sigma": float(np.mean(tb)) if tb else None, "tau_bias_sigma_se": _se(tb),
                    "realizations": cfg.realizations, "by_noise": by_noise}
@@ -290,9 +293,9 @@ def table_markdown(rows: list[dict]) -> str:
     return "\n".join(out) + "\n"
 
 
-CSV_KEYS = ["case", "name", "r_input", "noise", "r_mean", "r_sigma", "r_upper95", "r_detached", "r_bias_sigma", "r_bias_sigma_se",
+CSV_KEYS = ["case", "name", "r_input", "noise", "r_mean", "r_mean_se", "r_sigma", "r_upper95", "r_detached", "r_bias_sigma", "r_bias_sigma_se",
             "chi2_per_n",
-            "tau_mean", "tau_sigma", "tau_bias_sigma", "tau_bias_sigma_se", "paper_r_mean", "paper_r_sigma",
+            "tau_mean", "tau_mean_se", "tau_sigma", "tau_bias_sigma", "tau_bias_sigma_se", "paper_r_mean", "paper_r_sigma",
             "paper_r_upper95", "paper_r_bias_sigma", "paper_tau_mean", "paper_tau_sigma", "paper_tau_bias_sigma",
             "realizations"]
 
