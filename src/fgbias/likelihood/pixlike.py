@@ -57,6 +57,10 @@ DEFAULT_R_MAX = 0.5
 DEFAULT_R_POINTS = 1001
 #: Largest r the automatic extension goes to before giving up.
 R_EXTEND_LIMIT = 1000.0
+#: Up to this many unmasked values the dense checks of the low-rank r residual assemble
+#: ``S_scalar + N`` and ``S_tensor`` once and form ``S(r) + N`` by one axpy per node (three n x n
+#: matrices: 0.5 GB at Nside 16); above it (Nside 32: 7.8 GB) each node is assembled afresh.
+DENSE_NODE_CACHE_N = 8000
 #: Relative asymmetry of N tolerated (round-off of a covariance written by another code).
 _SYMMETRY_RTOL = 1e-10
 _LN2PI = math.log(2.0 * math.pi)
@@ -283,9 +287,13 @@ class PixelLikelihood:
         """
         return self._dense_at(r, tau, self._data_matrix(maps))
 
-    def _dense_at(self, r: float, tau: float, data: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Dense ``ln L`` and quadratic form at (r, tau) for data columns (n, n_maps)."""
-        chol = _cholesky(self.total_covariance(r, tau), f"r={r:g}, tau={tau:g}")
+    def _dense_at(self, r: float, tau: float, data: np.ndarray, cov: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Dense ``ln L`` and quadratic form at (r, tau) for data columns (n, n_maps).
+
+        ``cov``: ``S(r, tau) + N`` when the caller has it (it is overwritten), else it is assembled.
+        """
+        cov = self.total_covariance(r, tau) if cov is None else cov
+        chol = _cholesky(cov, f"r={r:g}, tau={tau:g}")
         z = sla.solve_triangular(chol, data, lower=True, check_finite=False)
         quad = np.sum(z * z, axis=0)
         return -0.5 * (quad + _logdet(chol) + self.n * _LN2PI), quad
@@ -442,13 +450,28 @@ class PixelLikelihood:
         # [-0.006, 0.35] by 5e-5): nodes stay above r_min / 4, the continuation is linear below
         lo = max(lo, 0.25 * fac.r_min)
 
+        parts = None
+        if self.n <= DENSE_NODE_CACHE_N:
+            # S(r) + N = (S_scalar + N) + r S_tensor: assembled once, one axpy per node (the
+            # assembly costs about half a Cholesky at Nside 16)
+            scalar, tensor = self._spectra(fac.tau)
+            base, tens = self.geometry.covariances([(scalar.ee, scalar.bb), (tensor.ee, tensor.bb)], self.pixwin)
+            parts = (self._add_noise(base), tens, np.empty_like(base))
+
         def diff(x: float) -> np.ndarray:
-            e_lnl, e_quad = self._dense_at(x, fac.tau, data)
+            cov = None
+            if parts is not None:
+                cov = parts[2]
+                np.multiply(parts[1], x, out=cov)
+                cov += parts[0]
+            e_lnl, e_quad = self._dense_at(x, fac.tau, data, cov)
             a_lnl, a_quad = fac.lnl(np.array([x]), y2)
             progress(1)
             return np.stack([e_lnl - a_lnl[:, 0], e_quad - a_quad[:, 0]], axis=1)
 
-        return lowrank.fit_residual(fac.r0, lo, hi, diff)
+        fit = lowrank.fit_residual(fac.r0, lo, hi, diff)
+        del parts
+        return fit
 
     def _auto_r_grid(self, fac: _RFactor, y2: np.ndarray, points: int) -> np.ndarray:
         r_max, base = DEFAULT_R_MAX, points
