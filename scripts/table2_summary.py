@@ -16,7 +16,10 @@ prints (or writes) a Markdown table:
 
 Usage::
 
-    python scripts/table2_summary.py STUDY_DIR [--out FILE.md]
+    python scripts/table2_summary.py STUDY_DIR [--alt OTHER_STUDY_DIR] [--out FILE.md]
+
+``--alt``: the other hand-offs' columns from another study folder on the same seeds (e.g. one
+with fewer realizations and ``--noise response,marginal``); its realization count is stated.
 
 r and tau are dimensionless; sigma is the posterior standard deviation of one realization.
 """
@@ -65,7 +68,23 @@ def load(folder: Path) -> tuple[list[dict], dict]:
     return rows, by
 
 
-def markdown(rows: list[dict], ens: dict) -> str:
+def merge_alt(rows: list[dict], ens: dict, alt_rows: list[dict], alt_ens: dict) -> int:
+    """Copy the other hand-offs' columns of ``alt_rows`` into ``rows``; returns their realizations."""
+    alt = {(r["case"], float(r["r_input"])): r for r in alt_rows}
+    for row in rows:
+        other = alt.get((row["case"], float(row["r_input"])))
+        if other is None:
+            continue
+        for noise, cols in other["by_noise"].items():
+            if noise != row["noise"]:
+                row["by_noise"][noise] = cols
+                g = alt_ens.get((row["case"], float(row["r_input"]), noise))
+                if g is not None:
+                    ens[(row["case"], float(row["r_input"]), noise)] = g
+    return alt_rows[0]["realizations"] if alt_rows else 0
+
+
+def markdown(rows: list[dict], ens: dict, alt_realizations: int | None = None) -> str:
     noises = list(rows[0]["by_noise"]) if rows else []
     primary = rows[0]["noise"] if rows else None
     alts = [n for n in noises if n != primary]
@@ -77,8 +96,10 @@ def markdown(rows: list[dict], ens: dict) -> str:
         head += [f"r (r=0.1): {a}", f"bias (σ): {a}"]
     head += ["paper − ours (z)", f"r (r=0): {primary}", "detached", "paper", f"τ: {primary}", "paper",
              "τ bias (σ)", "paper"]
+    alt_note = (f" The {', '.join(alts)} columns: the first {alt_realizations} of those realizations."
+                if alts and alt_realizations and alt_realizations != n_real else "")
     out = [f"Realizations per cell: {n_real}. Values: realization mean ± standard error of that mean; "
-           "σ is the mean posterior width of one realization.", "",
+           "σ is the mean posterior width of one realization." + alt_note, "",
            "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for cid in ids:
         r1, r0 = by.get((cid, 0.1)), by.get((cid, 0.0))
@@ -123,10 +144,12 @@ def markdown(rows: list[dict], ens: dict) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("folder", type=Path)
+    ap.add_argument("--alt", type=Path)
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     rows, ens = load(args.folder)
-    text = markdown(rows, ens)
+    n_alt = merge_alt(rows, ens, *load(args.alt)) if args.alt else None
+    text = markdown(rows, ens, n_alt)
     if args.out:
         args.out.write_text(text)
     print(text, end="")
