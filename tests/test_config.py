@@ -25,7 +25,7 @@ from fgbias.units import pixel_side_arcmin
 
 def test_every_table1_case_is_embedded() -> None:
     assert case_ids() == CASE_ORDER
-    assert CASE_ORDER == ["1", "2", "A", "B", "C", "D", "E", "F", "G", "H", "I", "F2", "G2", "F3"]
+    assert CASE_ORDER == ["1", "2", "A", "B", "C", "D", "E", "F", "G", "H", "I", "F2", "G2", "F3", "F4", "H4"]
 
 
 def test_cases_simulate_what_table1_says() -> None:
@@ -34,9 +34,9 @@ def test_cases_simulate_what_table1_says() -> None:
         assert sim.nside == 16 and sim.mask.kind == "p06like" and sim.mask.fsky == 0.74, cid
         assert sim.cmb.tau == 0.1 and sim.dust.pol_fraction == 0.04, cid
     # synchrotron: uniform -3, or the model-4 map for 2 and the prior-mismatch tests on its sky
-    for cid in ("1", "A", "B", "C", "D", "E", "H", "I"):
+    for cid in ("1", "A", "B", "C", "D", "E", "H", "I", "H4"):
         assert s[cid].synchrotron.beta == -3.0, cid
-    for cid in ("2", "F", "G", "F2", "G2", "F3"):
+    for cid in ("2", "F", "G", "F2", "G2", "F3", "F4"):
         assert s[cid].synchrotron.beta == "model4", cid
     assert s["C"].synchrotron.model == "curved_power_law" and s["C"].synchrotron.curvature == -0.3
     assert s["C"].synchrotron.nu0_ghz == 23.0
@@ -69,6 +69,10 @@ def test_cases_model_what_table1_says() -> None:
         assert sync[cid] == (-3.0, 0.3), cid
     assert m["B"].dust.sed == "mbb" and m["B"].dust.temperature_k == 16.4
     assert m["F2"].qu_common and m["G2"].qu_common and not m["F"].qu_common
+    # F4, H4: F and H with indices on Nside-4 patches (issue 9); every other case per pixel
+    assert sync["F4"] == sync["F"] and dust["H4"] == dust["H"] and sync["H4"] == sync["H"]
+    assert m["F4"].nside_beta == m["H4"].nside_beta == 4
+    assert all(mm.nside_beta is None and mm.amplitude_prior == "auto" for c, mm in m.items() if c not in ("F4", "H4"))
     assert all(mm.freefree is None and mm.spinning_dust is None for mm in m.values())
 
 

@@ -228,6 +228,13 @@ class ModelConfig(_Strict):
     channels: list[str] | None = Field(None, description="subset of the data's channels (default: all)")
     qu_common: bool = Field(False, description="one set of indices for Q and U (tests F2, G2); paper default: independent")
     nside_beta: int | None = Field(None, description="Nside of the spectral-parameter patches (default: the map Nside)")
+    # issue 9: the flat amplitude prior's volume term -(P/2) ln|A^T N^-1 A| grows with the P
+    # elements of a patch and drags low signal-to-noise patches to a support corner; 'jeffreys'
+    # (p(a | beta) ∝ |A^T N^-1 A|^(1/2) per element) removes it.  Registry and derivation:
+    # fgbias.separation.amplitude_prior.  'auto': flat per pixel (the paper), jeffreys on patches.
+    amplitude_prior: Literal["auto", "flat", "jeffreys"] = Field(
+        "auto", description="amplitude prior: 'flat' (the paper), 'jeffreys' (conditional Jeffreys "
+        "prior, |A^T N^-1 A|^(1/2) per element), or 'auto' (flat per pixel, jeffreys when nside_beta < nside)")
 
     @field_validator("nside_beta")
     @classmethod
@@ -317,6 +324,8 @@ def describe_model(model: ModelConfig) -> str:
         parts.append("Q/U common indices")
     if model.nside_beta is not None:
         parts.append(f"indices at Nside {model.nside_beta}")
+    if model.amplitude_prior != "auto":
+        parts.append(f"{model.amplitude_prior} amplitude prior")
     return "; ".join(parts)
 
 
@@ -389,7 +398,7 @@ def _embedded() -> dict[str, CaseConfig]:
 
 
 #: The paper's order of Table 1 / Table 2, then the variants of its discussion.
-CASE_ORDER = ["1", "2", "A", "B", "C", "D", "E", "F", "G", "H", "I", "F2", "G2", "F3"]
+CASE_ORDER = ["1", "2", "A", "B", "C", "D", "E", "F", "G", "H", "I", "F2", "G2", "F3", "F4", "H4"]
 
 
 def case_ids() -> list[str]:

@@ -40,8 +40,12 @@ def mixing_default(nu: np.ndarray, theta: np.ndarray, fixed: dict) -> np.ndarray
     return np.stack([cmb, sync, dust], axis=-1)
 
 
-def brute_force(nu, d, sigma, priors, fixed, n=401, mixing=mixing_default):
+def brute_force(nu, d, sigma, priors, fixed, n=401, mixing=mixing_default, volume_power=1.0):
     """Posterior moments of one unit on a dense grid.
+
+    ``volume_power`` is the power ``c`` of ``|M|^(-c/2)`` left by integrating out the amplitudes:
+    1 under a flat amplitude prior, 0 under the conditional Jeffreys prior ``|M|^(1/2)`` (the
+    amplitude integral is then ``(2 pi)^(K/2) exp(-chi2_min/2)`` per element, by the Gaussian integral).
 
     Parameters
     ----------
@@ -66,7 +70,7 @@ def brute_force(nu, d, sigma, priors, fixed, n=401, mixing=mixing_default):
         x = np.linalg.solve(M, b[..., None])[..., 0]
         _, logdet = np.linalg.slogdet(M)
         c2 = np.sum(w * d[p] ** 2) - np.einsum("gk,gk->g", b, x)
-        ln_like += -0.5 * c2 - 0.5 * logdet + 0.5 * (k - c) * np.log(2 * np.pi) + 0.5 * np.sum(np.log(w))
+        ln_like += -0.5 * c2 - 0.5 * volume_power * logdet + 0.5 * (k - c) * np.log(2 * np.pi) + 0.5 * np.sum(np.log(w))
         chi2 += c2
         cmb_mean[:, p] = x[:, 0]
         cmb_var[:, p] = np.linalg.solve(M, np.broadcast_to(np.eye(k)[0], (th.shape[0], k))[..., None])[:, 0, 0]

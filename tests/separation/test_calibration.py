@@ -30,21 +30,24 @@ from fgbias.config import ModelConfig
 from fgbias.separation import separate
 from fgbias.separation.synthetic import synthetic_sky
 
-#: (Nside, sky options, model options).  The patch case has 4 pixels per patch, hence 4 times
-#: fewer independent units at the same Nside; it runs at Nside 32 to keep 6144 of them.
+#: (Nside, sky options, model options).  The patch cases have 4 pixels per patch, hence 4 times
+#: fewer independent units at the same Nside; they run at Nside 32 to keep 6144 of them.  The
+#: patch default is the Jeffreys amplitude prior (issue 9); the paper's flat prior is kept.
 CASES = {
     "per_pixel": (16, dict(), dict()),
     "qu_common": (16, dict(qu_common_beta=True), dict(qu_common=True)),
     "patch_4pix": (32, dict(beta_nside=16), dict(nside_beta=16)),
+    "patch_4pix_flat": (32, dict(beta_nside=16), dict(nside_beta=16, amplitude_prior="flat")),
 }
 
 
-@pytest.mark.parametrize("name", [pytest.param(k, marks=pytest.mark.slow) if k == "patch_4pix" else k for k in CASES])
+@pytest.mark.parametrize("name", [pytest.param(k, marks=pytest.mark.slow) if k.startswith("patch") else k for k in CASES])
 def test_calibration(name):
     nside, sky_opts, model_opts = CASES[name]
     sky = synthetic_sky(nside, seed=21, **sky_opts)
     model = ModelConfig(**model_opts)
     res = separate(sky.observation, model, n_samples=0)
+    assert res.model.amplitude_prior.name == ("flat" if name in ("per_pixel", "qu_common", "patch_4pix_flat") else "jeffreys")
     sd = np.sqrt(res.cmb.covariance.variance)
     z = ((res.cmb.mean - sky.cmb) / sd).ravel()
     n = z.size

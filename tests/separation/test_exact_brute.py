@@ -132,10 +132,12 @@ def test_one_pixel_three_parameters(sep_ref):
     _compare(res, b, 5, [(0, 5)], ["synchrotron_beta_Q", "dust_beta_Q", "dust_temperature_k_Q"], 12)
 
 
+@pytest.mark.parametrize("amplitude_prior,volume_power", [("flat", 1.0), ("jeffreys", 0.0)])
 @pytest.mark.parametrize("qu_common", [False, True], ids=["qu_independent", "qu_common"])
-def test_one_patch(sep_ref, qu_common):
+def test_one_patch(sep_ref, qu_common, amplitude_prior, volume_power):
     """A patch of 4 pixels at Nside_beta 1 in an Nside 2 map (Q/U independent: 4 elements;
-    common: 8), its members found from the pixel centres with healpy."""
+    common: 8), its members found from the pixel centres with healpy; under the paper's flat
+    amplitude prior and the conditional Jeffreys prior (issue 9, the default on patches)."""
     rng = stream(14, "separation", 0, "test-patch")
     nu = np.array([c.freq_ghz for c in sep_ref.planck])
     sig = np.array([c.sigma_pix(16) for c in sep_ref.planck]) * cmb_to_rj(nu)
@@ -146,12 +148,14 @@ def test_one_patch(sep_ref, qu_common):
         for p in pix:
             elems[(s, int(p))] = _pixel_data(nu, sig, rng.normal(0, 0.5), 1.5 * rng.normal(), 1.0 * rng.normal(), -2.9, 1.7, rng)
     obs, nu, sig = _sky(sep_ref, 2, elems, rng)
-    model = ModelConfig(nside_beta=1, qu_common=qu_common)
+    model = ModelConfig(nside_beta=1, qu_common=qu_common, amplitude_prior=amplitude_prior)
     res = separate(obs, model, n_samples=0)
+    assert res.model.amplitude_prior.name == amplitude_prior
     use = [(0, int(p)) for p in pix] + ([(1, int(p)) for p in pix] if qu_common else [])
     d = np.array([elems[e] for e in use])
     priors = [(-3.0, 0.3, -4.5, -1.5), (1.5, 0.5, -1.0, 4.0)]
-    b = sep_ref.brute(nu, d, np.broadcast_to(sig, d.shape), priors, {"free": ["bs", "bd"]}, n=401)
+    b = sep_ref.brute(nu, d, np.broadcast_to(sig, d.shape), priors, {"free": ["bs", "bd"]}, n=401,
+                      volume_power=volume_power)
     assert np.all(b.beta_sd / (np.array([3.0, 5.0]) / 400) > MIN_NODES_PER_SIGMA)
     suffix = "" if qu_common else "_Q"
     _compare(res, b, 7, use, [f"synchrotron_beta{suffix}", f"dust_beta{suffix}"], 48)

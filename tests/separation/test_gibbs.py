@@ -92,15 +92,19 @@ def test_gibbs_one_pixel(n_samples, burn):
     assert np.all(np.isfinite(gibbs.samples.ess["cmb"])) and np.all(gibbs.samples.ess["cmb"] > 0)
 
 
+@pytest.mark.parametrize("amplitude_prior", ["flat", "jeffreys"])
 @pytest.mark.parametrize("n_samples,burn", [pytest.param(200, 100, id="short"),
                                             pytest.param(3000, 500, id="long", marks=pytest.mark.slow)])
-def test_gibbs_one_patch(n_samples, burn):
+def test_gibbs_one_patch(n_samples, burn, amplitude_prior):
+    """Both samplers on the flat-prior posterior (the paper's) and on the Jeffreys one (issue 9),
+    whose index conditional carries the extra ``(1/2) sum_e ln|M_e(beta)|``."""
     obs = _replicated_patch(32)
-    model = ModelConfig(nside_beta=2)
+    model = ModelConfig(nside_beta=2, amplitude_prior=amplitude_prior)
     exact = separate(obs, model, n_samples=0)
     gibbs = separate(obs, model, sampler="gibbs", n_samples=n_samples, n_chains=2, burn_in=burn, seed=6)
     z = _zscores(gibbs, exact, ["synchrotron_beta_Q", "dust_beta_Q"])
-    _report(f"gibbs vs exact, one patch of 4 pixels, {2 * gibbs.geometry.n_units} chains x {n_samples}", z)
+    _report(f"gibbs vs exact, one patch of 4 pixels, {amplitude_prior} amplitude prior, "
+            f"{2 * gibbs.geometry.n_units} chains x {n_samples}", z)
     for k, v in z.items():
         assert np.all(np.abs(v) < 4), k
 

@@ -125,8 +125,25 @@ def separate_cmd(
              "full_sky": obs.mask is None, "provenance": provenance()}
     with atomic_directory(out, overwrite=overwrite, inputs=(source,)) as tmp:
         write_separation(result, tmp, extra_json=extra)
+    typer.echo(summary_line(result, out))
+
+
+def summary_line(result, out: Path) -> str:
+    """The one-line summary ``fgbias separate`` prints: geometry, fit, and what a user should check.
+
+    Besides the fit it names the units whose index sits within one prior sigma of a support
+    bound (a patch driven there by its prior, not its data: issue 9) and the largest change of
+    the exact grid's resolution check with the number of units above its tolerance.
+    """
     t = result.timings
-    typer.echo(f"wrote {out}: {result.sampler} sampler, {result.geometry.n_units} units "
-               f"(Nside_beta {result.geometry.nside_beta}, Q/U {'common' if result.geometry.qu_common else 'independent'}), "
-               f"covariance {result.cmb.covariance.kind}, mean chi2/unit {float(result.chi2.mean()):.2f} "
-               f"(expected ~{result.n_data_per_unit}), {t['total_s']:.1f} s")
+    g = result.geometry
+    dg = result.diagnostics
+    line = (f"wrote {out}: {result.sampler} sampler, {g.n_units} units "
+            f"(Nside_beta {g.nside_beta}, Q/U {'common' if g.qu_common else 'independent'}, "
+            f"{result.model.amplitude_prior.name} amplitude prior), "
+            f"covariance {result.cmb.covariance.kind}, mean chi2/unit {float(result.chi2.mean()):.2f} "
+            f"(expected ~{result.n_data_per_unit}), {dg.get('units_near_bound', 0)} units at a prior bound")
+    if "grid_check_max" in dg:
+        line += (f", grid check max {dg['grid_check_max']:.1e} ({dg['grid_check_units_above_tol']} units above "
+                 f"{result.grid.get('check_tol', 0):g})")
+    return line + f", {t['total_s']:.1f} s"

@@ -4,9 +4,11 @@ With flat amplitude priors and white noise the amplitudes of each element integr
 closed form (:mod:`fgbias.separation.linalg`), leaving for each unit (patch and Stokes, or
 patch) the marginal posterior of its D <= 3 spectral parameters::
 
-    ln p(beta | d) = ln prior(beta) + sum_elements [ -ln|M_e| / 2 + b_e^T M_e^-1 b_e / 2 ] + const
+    ln p(beta | d) = ln prior(beta) + sum_elements [ -c ln|M_e| / 2 + b_e^T M_e^-1 b_e / 2 ] + const
 
-with ``M_e = A^T N_e^-1 A`` and ``b_e = A^T N_e^-1 d_e`` per element (pixel and Stokes parameter).
+with ``M_e = A^T N_e^-1 A`` and ``b_e = A^T N_e^-1 d_e`` per element (pixel and Stokes parameter),
+and ``c = 1`` for the paper's flat amplitude prior, ``c = 0`` for the conditional Jeffreys prior
+(:mod:`fgbias.separation.amplitude_prior`, issue 9).
 The amplitudes are per element -- 6 N_p of them for three components, as in the paper -- so a
 patch's likelihood is the *sum of its elements' marginal log-likelihoods* at common indices (for
 uniform noise ``-(P/2) ln|M| + (1/2) sum_e b_e^T M^-1 b_e``), not one amplitude per patch.
@@ -202,7 +204,8 @@ def conditional_on_nodes(sm: SeparationModel, data: UnitData, lo: np.ndarray, hi
     cols = [linalg._full(c, dim) for c in sm.columns(nodes)]
     cond = linalg.Conditional(cols, data.wT, data.wdT, data.dwd, data.sum_ln_w, rank=dim)
     chi2_e = cond.chi2_min()
-    lnp = np.broadcast_to(cond.log_like_elements(chi2_e).sum(axis=-1) + _log_prior_grid(sm, nodes), (u,) + (n,) * dim)
+    ll = cond.log_like_elements(chi2_e, sm.amplitude_prior.volume_power)
+    lnp = np.broadcast_to(ll.sum(axis=-1) + _log_prior_grid(sm, nodes), (u,) + (n,) * dim)
     # a singular A^T N^-1 A (NaN, or +inf from ln|M| = -inf) has no posterior density
     lnp = np.where(np.isfinite(lnp), lnp, -np.inf)
     return cols, cond, chi2_e, lnp

@@ -5,7 +5,9 @@ Each iteration of each chain, for all units at once:
 1. ``a | beta, d``: every element's amplitudes from their Gaussian conditional
    ``N(M^-1 b, M^-1)`` (:mod:`fgbias.separation.linalg`);
 2. ``beta_j | a, beta_-j, d`` for each free parameter in turn: the conditional
-   ``ln p = ln prior(beta_j) - chi2(a, beta) / 2`` summed over the unit's elements, which needs
+   ``ln p = ln prior(beta_j) - chi2(a, beta) / 2`` summed over the unit's elements (plus, for a
+   non-flat amplitude prior, its ``(1 - c)/2 sum_e ln|M_e(beta)|``:
+   :mod:`fgbias.separation.amplitude_prior`), which needs
    only two C-vectors per unit (``chi2 = -2 alpha . u + alpha^2 . v + const`` with ``alpha`` the
    column of the parameter's component), is tabulated on an adaptive 1-D grid (17 nodes on the
    prior support, then 33 nodes on the ``ln p > max - 15`` box, refined while it shrinks or grows,
@@ -41,6 +43,7 @@ import numpy as np
 
 from fgbias.separation import grid as G
 from fgbias.separation import linalg
+from fgbias.separation.amplitude_prior import gibbs_log_density
 from fgbias.separation.exact import UnitData
 from fgbias.separation.model import SeparationModel
 from fgbias.seeds import stream
@@ -180,6 +183,14 @@ class _Sampler:
         chi2 = (cond.chi2_min() + zz).sum(axis=-1)[:, 0]
         return [ai[:, 0, :] for ai in a], chi2
 
+    def amplitude_prior_term(self, idx: np.ndarray, th: list) -> np.ndarray | float:
+        """The amplitude prior's ``(1 - c)/2 sum_e ln|M_e(beta)|`` at the nodes ``th`` (0 when flat)."""
+        prior = self.sm.amplitude_prior
+        if prior.volume_power == 1.0:
+            return 0.0
+        ld = linalg.log_det_normal(self.sm.columns(th), self.data.wT[idx], rank=1)  # (n_idx, n, Pw)
+        return gibbs_log_density(prior, ld, self.d.shape[1])
+
     def update_beta(self, theta: np.ndarray, amps: list, rng: np.random.Generator) -> np.ndarray:
         """One sweep over the free parameters, each from its conditional given a and the rest."""
         sm = self.sm
@@ -205,7 +216,7 @@ class _Sampler:
                 th[j] = x
                 col = sm.column(comp, th)  # (n_idx, n, C)
                 chi2 = -2.0 * np.einsum("unc,uc->un", col, uvec[idx]) + np.einsum("unc,uc->un", col * col, vvec[idx])
-                return sm.log_prior_1d(j, x) - 0.5 * chi2
+                return sm.log_prior_1d(j, x) - 0.5 * chi2 + self.amplitude_prior_term(idx, th)
 
             lo = np.full(theta.shape[0], self.lo[j])
             hi = np.full(theta.shape[0], self.hi[j])

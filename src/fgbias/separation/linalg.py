@@ -99,6 +99,15 @@ def normal_equations(cols: list[np.ndarray], wT: np.ndarray, wdT: np.ndarray, ra
     return M, b
 
 
+def log_det_normal(cols: list[np.ndarray], wT: np.ndarray, rank: int) -> np.ndarray:
+    """``ln|A^T W A|`` alone (U, *grid, Pw), NaN or -inf where it is singular (see :func:`normal_equations`)."""
+    cols = [_full(c, rank) for c in cols]
+    M = {(i, j): _pair(cols[i], cols[j], wT) for i in range(len(cols)) for j in range(i + 1)}
+    with np.errstate(invalid="ignore", divide="ignore"):
+        L, _ = cholesky(M, len(cols))
+        return log_det(L, len(cols))
+
+
 def cholesky(M: dict, k: int):
     """Closed-form Cholesky ``M = L L^T`` of a batch of K x K matrices (struct of arrays).
 
@@ -196,13 +205,24 @@ class Conditional:
         """A per-unit (U, P) array with singleton grid axes inserted."""
         return a.reshape((a.shape[0],) + (1,) * self.rank + a.shape[1:])
 
-    def log_like_elements(self, chi2: np.ndarray | None = None) -> np.ndarray:
-        """(U, *grid, P) marginal log-likelihood of each element (amplitudes integrated out)."""
-        chi2 = self.chi2_min() if chi2 is None else chi2
+    def log_det(self) -> np.ndarray:
+        """(U, *grid, Pw) ``ln|M|`` (NaN or -inf where M is singular)."""
         with np.errstate(invalid="ignore", divide="ignore"):
-            ld = log_det(self.L, self.k)  # (U, *grid, Pw)
+            return log_det(self.L, self.k)
+
+    def log_like_elements(self, chi2: np.ndarray | None = None, volume_power: float = 1.0) -> np.ndarray:
+        """(U, *grid, P) marginal log-likelihood of each element (amplitudes integrated out).
+
+        ``volume_power`` is the ``c`` of :mod:`fgbias.separation.amplitude_prior`: the amplitude
+        prior ``|M|^((1 - c)/2)``, 1 for the flat prior of unit density (the default).
+        """
+        chi2 = self.chi2_min() if chi2 is None else chi2
+        ld = self.log_det()  # (U, *grid, Pw)
         const = 0.5 * ((self.k - self.c) * LN2PI + self._grid(self.sum_ln_w))
-        return -0.5 * chi2 - 0.5 * ld + const
+        if volume_power == 1.0:
+            return -0.5 * chi2 - 0.5 * ld + const
+        # 0 * ln|M| must stay NaN where M is singular (no density there either way)
+        return -0.5 * chi2 - (0.5 * volume_power) * ld + const
 
     def cmb_mean(self) -> np.ndarray:
         """(U, *grid, P) conditional posterior mean of the CMB amplitude (uK_CMB)."""

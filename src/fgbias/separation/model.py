@@ -56,6 +56,7 @@ from fgbias import sed
 from fgbias.config import ModelConfig, Prior, describe_model
 from fgbias.errors import ConfigError, MapError
 from fgbias.observation import Observation
+from fgbias.separation.amplitude_prior import AMPLITUDE_PRIORS, AmplitudePrior, resolve_amplitude_prior
 from fgbias.units import cmb_to_rj
 
 #: Unit of each spectral parameter (by its key in the component's model table).
@@ -347,6 +348,8 @@ class SeparationModel:
     channel_names : tuple of str
     components : tuple of Component
         Foregrounds in model order.
+    amplitude_prior : AmplitudePrior
+        The resolved amplitude prior (:mod:`fgbias.separation.amplitude_prior`).
     free : tuple of ParamSpec
         Free parameters, in the order of the last axis of every parameter array.
     """
@@ -356,6 +359,7 @@ class SeparationModel:
     channel_names: tuple[str, ...]
     components: tuple[Component, ...]
     notes: tuple[str, ...] = ()
+    amplitude_prior: AmplitudePrior = AMPLITUDE_PRIORS["flat"]
     free: tuple[ParamSpec, ...] = field(init=False)
 
     def __post_init__(self) -> None:
@@ -415,7 +419,9 @@ class SeparationModel:
                 "freqs_ghz": [float(f) for f in self.freqs_ghz], "components": comps,
                 "amplitudes": dict(zip(self.amplitude_names, self.amplitude_units)),
                 "free_parameters": self.free_names, "qu_common": self.config.qu_common,
-                "nside_beta": self.config.nside_beta, "notes": list(self.notes)}
+                "nside_beta": self.config.nside_beta,
+                "amplitude_prior": self.amplitude_prior.describe(self.config.amplitude_prior),
+                "notes": list(self.notes)}
 
     # ------------------------------------------------------------------ prior
     @cached_property
@@ -523,7 +529,10 @@ def build_model(model: ModelConfig, obs: Observation, sampler: str = "exact") ->
     validate_observation(obs)
     obs = obs.select(model.channels)
     comps, notes = resolve_components(model)
-    sm = SeparationModel(model, np.asarray(obs.freqs_ghz, dtype=float), tuple(obs.names), comps, tuple(notes))
+    per_pixel = model.nside_beta is None or model.nside_beta == obs.nside
+    amp_prior = resolve_amplitude_prior(model.amplitude_prior, per_pixel)
+    sm = SeparationModel(model, np.asarray(obs.freqs_ghz, dtype=float), tuple(obs.names), comps, tuple(notes),
+                         amp_prior)
     if len(obs.channels) < sm.n_amp:
         raise ConfigError(f"the model has {sm.n_amp} amplitude components ({', '.join(sm.amplitude_names)}) "
                           f"but the data have only {len(obs.channels)} channels")

@@ -103,6 +103,28 @@ def _beta_maps(sm: SeparationModel, geom: Geometry, mean: np.ndarray, var: np.nd
     return bm, bs, units
 
 
+#: A unit's index is "at a bound" when its posterior mean is within this many prior sigmas of a
+#: support bound (issue 9: a run-away patch sits there with a tiny posterior width).
+NEAR_BOUND_SIGMA = 1.0
+
+
+def near_bound(sm: SeparationModel, geom: Geometry, beta_mean: np.ndarray) -> dict:
+    """Units whose posterior-mean index lies within ``NEAR_BOUND_SIGMA`` prior sigmas of a support bound.
+
+    Returns the diagnostics entries: the number of such units, the count per output parameter
+    name, and the definition.
+    """
+    if not sm.n_dim:
+        return {"units_near_bound": 0, "units_near_bound_by_parameter": {}}
+    lo, hi = sm.support.T
+    gap = NEAR_BOUND_SIGMA * sm.prior_sigma
+    near = (beta_mean < lo + gap) | (beta_mean > hi - gap)  # (U, D)
+    by = {name: int(np.sum(_per_patch(geom, near[:, j], st))) for name, j, st in _param_names(sm, geom)}
+    return {"units_near_bound": int(np.sum(near.any(axis=1))), "units_near_bound_by_parameter": by,
+            "near_bound_definition": f"posterior mean of an index within {NEAR_BOUND_SIGMA:g} prior sigma of its "
+                                     f"support bound"}
+
+
 def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_samples: int = 1000, seed: int = 0,
              n_chains: int = 4, burn_in: int | None = None, progress: bool = False,
              grid: E.GridSettings | None = None) -> SeparationResult:
@@ -226,6 +248,7 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
             continue
         handoff_cov[name] = _covariance(geom, h.compute(sm, data, post))
     timings["handoffs_s"] = time.perf_counter() - t0
+    diagnostics.update(near_bound(sm, geom, beta_mean))
     bm, bs, units = _beta_maps(sm, geom, beta_mean, beta_var)
     timings["total_s"] = time.perf_counter() - t_start
     return SeparationResult(cmb=product, beta_mean=bm, beta_std=bs, param_units=units, chi2=chi2, log_evidence=log_z,

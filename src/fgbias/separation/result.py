@@ -187,9 +187,12 @@ class SeparationResult:
                      "n_data_per_unit": self.n_data_per_unit, "expected_per_unit": self.n_data_per_unit,
                      "mean_per_unit": float(np.mean(self.chi2)), "total": float(np.sum(self.chi2)),
                      "n_data_total": int(self.n_data_per_unit * self.geometry.n_units)},
-            "log_evidence": {"convention": "ln p(d | model), amplitudes marginalized under a flat prior of unit "
-                                           "density per uK (uK_CMB for the CMB, uK_RJ for foregrounds), spectral "
-                                           "prior normalized over its bounds, Gaussian noise normalization included",
+            "log_evidence": {"convention": "ln p(d | model), amplitudes marginalized under " + (
+                                 "a flat prior of unit density per uK (uK_CMB for the CMB, uK_RJ for foregrounds)"
+                                 if self.model.amplitude_prior.name == "flat" else
+                                 f"the {self.model.amplitude_prior.name} amplitude prior (density |A^T N^-1 A|^(1/2) "
+                                 f"per element; comparable only with the same amplitude prior)") +
+                             ", spectral prior normalized over its bounds, Gaussian noise normalization included",
                              "total": float(np.sum(lz)) if np.all(np.isfinite(lz)) else None,
                              "method": self.diagnostics.get("log_evidence_method", "quadrature")},
             "handoffs": {name: {"file": covariance_filename(name), "summary": _handoff_summary(name)}

@@ -28,7 +28,7 @@ GROUPS = {
     "r_wrong_model.png": ("Incorrect model (paper Fig. 1)", ["1", "A", "B", "C"]),
     "r_extra_components.png": ("Extra components (paper Fig. 2)", ["1", "D", "E"]),
     "r_priors.png": ("Incorrect priors (paper Fig. 4)", ["2", "F", "G", "1", "H", "I"]),
-    "r_mitigation.png": ("Mitigation (paper Fig. 5)", ["2", "F", "F2", "F3", "G", "G2"]),
+    "r_mitigation.png": ("Mitigation (paper Fig. 5)", ["2", "F", "F2", "F3", "F4", "G", "G2", "1", "H", "H4"]),
 }
 
 
@@ -36,6 +36,8 @@ GROUPS = {
 #: one of its mismatch cases was run (a subset run draws no empty or baseline-only panel).
 PANELS = {
     "r_priors.png": [("synchrotron prior", ["2", "F", "G"]), ("dust prior", ["1", "H", "I"])],
+    # F4, H4: indices on Nside-4 patches, the paper's "larger pixels" (issue 9)
+    "r_mitigation.png": [("synchrotron prior", ["2", "F", "F2", "F3", "F4", "G", "G2"]), ("dust prior", ["1", "H", "H4"])],
 }
 BASELINES = ("1", "2")
 

@@ -1,0 +1,141 @@
+"""Acceptance ensembles of issue 9: tests 1 and 2 with the spectral indices on patches.
+
+For each test, realization (seed, realization i) and Nside_beta, with the default settings (the
+amplitude prior 'auto': flat per pixel, Jeffreys on patches) or ``--amplitude-prior``:
+
+* ``near_bound``: units whose posterior-mean index lies within one prior sigma of a support
+  bound (the separation's own diagnostic; the truth is never there in tests 1 and 2);
+* ``far3``: the fraction of (unit, index) pairs more than 3 posterior sigma from the truth, with
+  the truth of a patch the mean of the true index map over its pixels (test 1: uniform, so the
+  fraction should be ~0.0027 by chance; test 2: the truth varies inside a patch, a physical bias);
+* ``rms_q``, ``rms_u``: the CMB residual rms (posterior mean - true CMB) over the unmasked pixels,
+  uK_CMB, beside the per-pixel fit's on the same sky;
+* with ``--r``: the maximum-likelihood r and its sigma from the pixel likelihood (default
+  hand-off), at fixed tau = 0.1.
+
+Writes a JSON with every row and prints a markdown summary: mean +- standard error over the
+realizations.  Usage::
+
+    python scripts/patch_ensemble.py --tests 1,2 --nside-beta 1,2,4,8,16 --realizations 10 --out ens.json [--r]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def unit_truth(geom, sm, params: dict) -> np.ndarray:
+    """(U, D) true index of each unit: the mean of the true map over the patch's pixels."""
+    key = {"synchrotron_beta": "beta_synchrotron", "dust_beta": "beta_dust"}
+    out = np.empty((geom.n_units, sm.n_dim))
+    for j, name in enumerate(sm.free_names):
+        m = params[key[name]][0]
+        per_patch = m[geom.patch_pixels].mean(axis=1)
+        out[:, j] = per_patch[geom.unit_patch]
+    return out
+
+
+def one(case, model, r: float, seed: int, realization: int, nside_beta: int, do_r: bool, sky=None) -> dict:
+    from fgbias.separation import separate, write_separation
+
+    t0 = time.perf_counter()
+    res = separate(sky.observation, model.model_copy(update={"nside_beta": nside_beta}), n_samples=0)
+    geom = res.geometry
+    post = res.posterior
+    truth = unit_truth(geom, res.model, sky.parameters)
+    z = (post.beta_mean - truth) / np.sqrt(np.diagonal(post.beta_cov, axis1=1, axis2=2))
+    keep = sky.mask > 0.5
+    resid = res.cmb.mean - sky.cmb
+    row = {"test": case.id, "realization": realization, "nside_beta": nside_beta,
+           "amplitude_prior": res.model.amplitude_prior.name, "n_units": geom.n_units,
+           "near_bound": res.diagnostics["units_near_bound"], "far3": float(np.mean(np.abs(z) > 3)),
+           "n_far3": int(np.sum(np.abs(z) > 3)), "n_z": int(z.size), "max_abs_z": float(np.max(np.abs(z))),
+           "rms_q": float(np.sqrt(np.mean(resid[0, keep] ** 2))), "rms_u": float(np.sqrt(np.mean(resid[1, keep] ** 2))),
+           "grid_check_max": res.diagnostics.get("grid_check_max"),
+           "beta_bias": (post.beta_mean - truth).mean(axis=0).tolist()}
+    if do_r:
+        from fgbias.likelihood.cli import run_likelihood
+
+        with tempfile.TemporaryDirectory() as tmp:
+            write_separation(res, Path(tmp) / "sep")
+            s = run_likelihood(Path(tmp) / "sep", "r", Path(tmp) / "like", tau=0.1)
+        row.update(r_ml=s.get("ml"), r_mean=s.get("mean"), r_sigma=s.get("sigma"))
+    row["wall_s"] = time.perf_counter() - t0
+    return row
+
+
+def summarize(rows: list[dict]) -> str:
+    keys = sorted({(r["test"], r["nside_beta"]) for r in rows}, key=lambda k: (k[0], k[1]))
+    lines = ["| test | Nside_beta | prior | N | near bound (units) | frac > 3 sigma | rms Q (uK) | rms U (uK) | r (mean +- SE) | sigma_r |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for t, nb in keys:
+        sub = [r for r in rows if r["test"] == t and r["nside_beta"] == nb]
+        n = len(sub)
+
+        def ms(k, fmt="{:.3f}"):
+            v = np.array([r[k] for r in sub if r.get(k) is not None], dtype=float)
+            if v.size == 0:
+                return "-"
+            se = v.std(ddof=1) / np.sqrt(v.size) if v.size > 1 else float("nan")
+            return (fmt + " ± " + fmt).format(v.mean(), se)
+
+        nz = sum(r["n_z"] for r in sub)
+        nf = sum(r["n_far3"] for r in sub)
+        lines.append(f"| {t} | {nb} | {sub[0]['amplitude_prior']} | {n} | {sum(r['near_bound'] for r in sub)} of "
+                     f"{sum(r['n_units'] for r in sub)} | {nf}/{nz} = {nf / nz:.4f} (chance 0.0027) | {ms('rms_q')} | "
+                     f"{ms('rms_u')} | {ms('r_ml')} | {ms('r_sigma')} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--tests", default="1,2")
+    ap.add_argument("--nside-beta", default="1,2,4,8,16")
+    ap.add_argument("--realizations", type=int, default=10)
+    ap.add_argument("--first", type=int, default=0, help="first realization index")
+    ap.add_argument("--seed", type=int, default=2012)
+    ap.add_argument("--r-input", type=float, default=0.1)
+    ap.add_argument("--nside", type=int, default=None, help="override the map Nside (default: the case's, 16)")
+    ap.add_argument("--amplitude-prior", default=None, help="override the model's amplitude prior")
+    ap.add_argument("--r", action="store_true", help="also the pixel likelihood of r (slow)")
+    ap.add_argument("--out", required=True)
+    a = ap.parse_args(argv)
+    from fgbias.config import get_case
+    from fgbias.sky.simulate import simulate
+
+    rows = []
+    out = Path(a.out)
+    if out.exists():
+        rows = json.loads(out.read_text())["rows"]
+    done = {(r["test"], r["realization"], r["nside_beta"]) for r in rows}
+    nbs = [int(x) for x in a.nside_beta.split(",")]
+    for t in a.tests.split(","):
+        case = get_case(t)
+        model = case.model
+        if a.amplitude_prior:
+            model = model.model_copy(update={"amplitude_prior": a.amplitude_prior})
+        for i in range(a.first, a.first + a.realizations):
+            todo = [nb for nb in nbs if (t, i, nb) not in done]
+            if not todo:
+                continue
+            sky = simulate(case, a.r_input, a.seed, nside=a.nside, realization=i)
+            for nb in todo:
+                if nb > sky.nside:
+                    continue
+                row = one(case, model, a.r_input, a.seed, i, nb, a.r, sky=sky)
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+                out.write_text(json.dumps({"args": vars(a), "rows": rows}, indent=1))
+    print(summarize(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
