@@ -105,6 +105,7 @@ def main(argv=None) -> int:
     ap.add_argument("--nside", type=int, default=None, help="override the map Nside (default: the case's, 16)")
     ap.add_argument("--amplitude-prior", default=None, help="override the model's amplitude prior")
     ap.add_argument("--r", action="store_true", help="also the pixel likelihood of r (slow)")
+    ap.add_argument("--r-nside-beta", default=None, help="with --r: only at these Nside_beta (default all)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     from fgbias.config import get_case
@@ -116,6 +117,7 @@ def main(argv=None) -> int:
         rows = json.loads(out.read_text())["rows"]
     done = {(r["test"], r["realization"], r["nside_beta"]) for r in rows}
     nbs = [int(x) for x in a.nside_beta.split(",")]
+    r_nbs = set(nbs if a.r_nside_beta is None else [int(x) for x in a.r_nside_beta.split(",")])
     for t in a.tests.split(","):
         case = get_case(t)
         model = case.model
@@ -129,7 +131,7 @@ def main(argv=None) -> int:
             for nb in todo:
                 if nb > sky.nside:
                     continue
-                row = one(case, model, a.r_input, a.seed, i, nb, a.r, sky=sky)
+                row = one(case, model, a.r_input, a.seed, i, nb, a.r and nb in r_nbs, sky=sky)
                 rows.append(row)
                 print(json.dumps(row), flush=True)
                 out.write_text(json.dumps({"args": vars(a), "rows": rows}, indent=1))

@@ -90,7 +90,7 @@ def test_pivot_reparametrization(prior):
     l30, bs, p_el = _unit_lnp(sky.observation, base)
     l23, _, _ = _unit_lnp(sky.observation, moved)
     diff = l23 - l30  # (U, n, n)
-    expected = 0.0 if prior == "jeffreys" else p_el * bs * np.log(23.0 / 30.0)  # along the beta_s axis
+    expected = np.zeros_like(bs) if prior == "jeffreys" else p_el * bs * np.log(23.0 / 30.0)  # along the beta_s axis
     resid = diff - np.asarray(expected)[None, :, None]
     resid = resid - resid.mean(axis=(1, 2), keepdims=True)  # up to a constant per unit
     scale = np.abs(l30 - l30.max(axis=(1, 2), keepdims=True)).max()

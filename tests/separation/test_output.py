@@ -68,10 +68,18 @@ def test_dust_temperature_map_unit(tmp_path):
     assert fits.getheader(tmp_path / "beta_dust_temperature_k_Q_mean.fits", 1)["BUNIT"] == "K"
 
 
-def test_separate_command(sim_folder, tmp_path):
+def test_separate_command(sim_folder, tmp_path, capsys):
     out = tmp_path / "sepF"
     separate_cmd(sim_folder, out, samples=10)
     summary = json.loads((out / "separation.json").read_text())
+    # issue 9: the line names the amplitude prior, the units at a prior bound and the grid check,
+    # with the values of separation.json
+    line = capsys.readouterr().out
+    dg = summary["diagnostics"]
+    assert "flat amplitude prior" in line and summary["model"]["amplitude_prior"]["name"] == "flat"
+    assert f"{dg['units_near_bound']} units at a prior bound" in line
+    assert f"grid check max {dg['grid_check_max']:.1e} ({dg['grid_check_units_above_tol']} units above" in line
+    assert set(dg["units_near_bound_by_parameter"]) == {"synchrotron_beta_Q", "synchrotron_beta_U", "dust_beta_Q", "dust_beta_U"}
     # the model comes from the simulation's config.resolved.toml: test F's prior
     assert summary["resolved_model"]["synchrotron"]["beta"]["mean"] == -2.5
     assert summary["model_from"].endswith("config.resolved.toml")
@@ -87,6 +95,10 @@ def test_separate_command(sim_folder, tmp_path):
     separate_cmd(sim_folder, out2, case="1", nside_beta=2, qu_common=True, samples=0, sampler="exact")
     s2 = json.loads((out2 / "separation.json").read_text())
     assert s2["resolved_model"]["synchrotron"]["beta"]["mean"] == -3.0
+    assert s2["model"]["amplitude_prior"] == {**s2["model"]["amplitude_prior"], "name": "jeffreys", "requested": "auto"}
+    out3 = tmp_path / "sep1flat"
+    separate_cmd(sim_folder, out3, case="1", nside_beta=2, amplitude_prior="flat", samples=0)
+    assert json.loads((out3 / "separation.json").read_text())["model"]["amplitude_prior"]["name"] == "flat"
     assert s2["geometry"] == {**s2["geometry"], "nside_beta": 2, "qu_common": True, "covariance_kind": "patch"}
     with pytest.raises(FgbiasError, match="nside_beta 8"):
         separate_cmd(sim_folder, tmp_path / "x", nside_beta=8)

@@ -65,7 +65,7 @@ def test_quick_end_to_end(quick_run):
     out, rc, wall = quick_run
     assert rc == 0
     rows = json.loads((out / "table.json").read_text())
-    # all 14 cases for both input r, with finite numbers in every cell we report
+    # every case (CASE_ORDER) for both input r, with finite numbers in every cell we report
     assert {(r["case"], r["r_input"]) for r in rows} == {(c, r) for c in CASE_ORDER for r in (0.0, 0.1)}
     for row in rows:
         for key in ("r_mean", "r_sigma", "r_upper95", "tau_mean", "tau_sigma"):

@@ -6,7 +6,7 @@ raised as a :class:`fgbias.errors.FgbiasError` with a one-line message.
 Where the model comes from, in order: ``--case ID`` (an embedded test id or a case TOML); else
 for a simulation folder its ``config.resolved.toml`` (the case it was simulated with, so the
 separation uses that case's model); else for a data TOML its ``[model]`` table.
-``--nside-beta`` and ``--qu-common/--no-qu-common`` then override the model.
+``--nside-beta``, ``--qu-common/--no-qu-common`` and ``--amplitude-prior`` then override the model.
 """
 
 from __future__ import annotations
@@ -45,7 +45,8 @@ def validate_model(data: dict, source: str) -> ModelConfig:
         raise ConfigError(_format_validation_error(exc, source)) from None
 
 
-def resolve_model(source: Path, case: str | None, nside_beta: int | None, qu_common: bool | None) -> tuple[ModelConfig, str]:
+def resolve_model(source: Path, case: str | None, nside_beta: int | None, qu_common: bool | None,
+                  amplitude_prior: str | None = None) -> tuple[ModelConfig, str]:
     """The model to separate with, and a description of where it came from."""
     if case is not None:
         model, origin = get_case(case).model, f"case {case}"
@@ -56,6 +57,8 @@ def resolve_model(source: Path, case: str | None, nside_beta: int | None, qu_com
         overrides["nside_beta"] = nside_beta
     if qu_common is not None:
         overrides["qu_common"] = qu_common
+    if amplitude_prior is not None:
+        overrides["amplitude_prior"] = amplitude_prior
     if overrides:
         model = validate_model({**model.model_dump(), **overrides}, "command-line options")
         origin += " with " + ", ".join(f"{k} = {v}" for k, v in overrides.items())
@@ -103,6 +106,7 @@ def separate_cmd(
     burn_in: Annotated[Optional[int], typer.Option("--burn-in", help="Gibbs iterations discarded per chain (default samples/4)")] = None,
     nside_beta: Annotated[Optional[int], typer.Option("--nside-beta", help="Nside of the spectral-parameter patches")] = None,
     qu_common: Annotated[Optional[bool], typer.Option("--qu-common/--no-qu-common", help="one set of indices for Q and U")] = None,
+    amplitude_prior: Annotated[Optional[str], typer.Option("--amplitude-prior", help="auto (flat per pixel, jeffreys on patches), flat (the paper) or jeffreys")] = None,
     progress: Annotated[bool, typer.Option("--progress", help="show a progress bar (gibbs)")] = False,
     full_sky: Annotated[bool, typer.Option("--full-sky", help="analyse every pixel: accept data without a mask")] = False,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="replace an existing output folder that fgbias wrote")] = False,
@@ -116,7 +120,7 @@ def separate_cmd(
 
     # the output folder first: a bad --out must not cost a separation
     check_output(out, overwrite, inputs=(source,))
-    model, origin = resolve_model(source, case, nside_beta, qu_common)
+    model, origin = resolve_model(source, case, nside_beta, qu_common, amplitude_prior)
     obs = read_observation(source, full_sky=full_sky)
     result = separate(obs, model, sampler=sampler, n_samples=samples, seed=seed, n_chains=chains,
                       burn_in=burn_in, progress=progress)
