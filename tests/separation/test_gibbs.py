@@ -107,6 +107,28 @@ def test_gibbs_one_patch(n_samples, burn, amplitude_prior):
             f"{2 * gibbs.geometry.n_units} chains x {n_samples}", z)
     for k, v in z.items():
         assert np.all(np.abs(v) < 4), k
+    # how far apart the two priors' posteriors are, in units of this test's Monte-Carlo error
+    other = separate(obs, model.model_copy(update={"amplitude_prior": "jeffreys" if amplitude_prior == "flat" else "flat"}),
+                     n_samples=0)
+    _report("  the same chains against the other amplitude prior's exact posterior",
+            _zscores(gibbs, other, ["synchrotron_beta_Q", "dust_beta_Q"]))
+
+
+def test_gibbs_jeffreys_large_patch():
+    """A faint patch of 16 pixels (32 elements with Q and U alike): the Jeffreys and flat posteriors
+    are far apart there, and the Gibbs chains must follow the Jeffreys one (issue 9)."""
+    obs = _replicated_patch(34, nside=8, nside_beta=2)
+    model = ModelConfig(nside_beta=2, amplitude_prior="jeffreys")
+    exact = separate(obs, model, n_samples=0)
+    flat = separate(obs, model.model_copy(update={"amplitude_prior": "flat"}), n_samples=0)
+    gibbs = separate(obs, model, sampler="gibbs", n_samples=300, n_chains=2, burn_in=100, seed=7)
+    names = ["synchrotron_beta_Q", "dust_beta_Q"]
+    z, z_flat = _zscores(gibbs, exact, names), _zscores(gibbs, flat, names)
+    _report("gibbs vs exact, Jeffreys, one patch of 16 pixels", z)
+    _report("  the same chains against the flat prior's exact posterior", z_flat)
+    for k, v in z.items():
+        assert np.all(np.abs(v) < 4), k
+    assert max(float(np.max(np.abs(v))) for v in z_flat.values()) > 4
 
 
 def test_gibbs_streams_and_reproducibility():
