@@ -232,6 +232,11 @@ class ModelConfig(_Strict):
     # elements of a patch and drags low signal-to-noise patches to a support corner; 'jeffreys'
     # (p(a | beta) ∝ |A^T N^-1 A|^(1/2) per element) removes it.  Registry and derivation:
     # fgbias.separation.amplitude_prior.  'auto': flat per pixel (the paper), jeffreys on patches.
+    # issue 9, item 5: 'empirical_bayes' replaces each Gaussian index prior by N(mu, s) with mu and s
+    # fitted to all the data (fgbias.separation.hierarchical); the priors given are its start.
+    index_prior: Literal["fixed", "empirical_bayes"] = Field(
+        "fixed", description="'fixed': the priors as given (the paper); 'empirical_bayes': learn their mean and "
+        "width from the data")
     amplitude_prior: Literal["auto", "flat", "jeffreys"] = Field(
         "auto", description="amplitude prior: 'flat' (the paper), 'jeffreys' (conditional Jeffreys "
         "prior, |A^T N^-1 A|^(1/2) per element), or 'auto' (flat per pixel, jeffreys when nside_beta < nside)")
@@ -324,6 +329,8 @@ def describe_model(model: ModelConfig) -> str:
         parts.append("Q/U common indices")
     if model.nside_beta is not None:
         parts.append(f"indices at Nside {model.nside_beta}")
+    if model.index_prior != "fixed":
+        parts.append("index priors learned (empirical Bayes)")
     if model.amplitude_prior != "auto":
         parts.append(f"{model.amplitude_prior} amplitude prior")
     return "; ".join(parts)

@@ -161,6 +161,13 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
     """
     _check_args(sampler, n_samples, n_chains, burn_in, seed)
     t_start = time.perf_counter()
+    learned = None
+    if isinstance(model, ModelConfig) and model.index_prior == "empirical_bayes":
+        # issue 9, item 5: the index priors' means and widths fitted to all the data first
+        from fgbias.separation.hierarchical import learn_index_prior
+
+        model, learned = learn_index_prior(model, obs, grid)
+        learned["wall_s"] = time.perf_counter() - t_start
     sm, obs_sel = build_model(model, obs, sampler)
     geom = make_geometry(obs_sel.nside, model.nside_beta, model.qu_common)
     d, w = unit_data(obs_sel, geom)
@@ -168,6 +175,9 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
     t_setup = time.perf_counter() - t_start
     timings = {"setup_s": t_setup}
     diagnostics: dict = {}
+    if learned is not None:
+        diagnostics["index_prior"] = learned
+        timings["index_prior_s"] = learned["wall_s"]
     grid_info: dict = {"free_parameters_per_unit": sm.n_dim}
     settings = {"sampler": sampler, "n_samples": int(n_samples), "seed": int(seed)}
     post = None
