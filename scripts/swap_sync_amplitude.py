@@ -13,7 +13,7 @@ prints the paired bias with its standard error next to the unscaled ensemble's.
 
 Usage::
 
-    python scripts/swap_sync_amplitude.py OUT_DIR [--scale 0.79] [--realizations 10] [--workers 2] [--nside 16]
+    python scripts/swap_sync_amplitude.py OUT_DIR [--scale 0.79] [--realizations 10] [--workers 2] [--nside 16] [--tau]
 """
 
 from __future__ import annotations
@@ -59,6 +59,7 @@ def main() -> None:
     ap.add_argument("--realizations", type=int, default=10)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--nside", type=int, default=16)
+    ap.add_argument("--tau", action="store_true", help="also the tau likelihood (at r = 0.1)")
     args = ap.parse_args()
     from fgbias.study.paper import StudyConfig, run_paper
 
@@ -67,12 +68,13 @@ def main() -> None:
     write_template(template, args.scale)
     ids = register(template)
     cfg = StudyConfig(cases=ids, realizations=args.realizations, r_inputs=(0.1,), noise=("response",),
-                      tau_likelihood=False, nside=args.nside)
+                      tau_likelihood=args.tau, nside=args.nside)
     res = run_paper(args.out, cfg, executor="local", workers=args.workers, progress=False)
     row = {r["case"]: r for r in res["rows"]}["Fs"]
     out = {"scale": args.scale, "realizations": args.realizations, "bias_sigma": row["r_bias_sigma"],
            "bias_sigma_se": row["r_bias_sigma_se"], "r_mean": row["r_mean"], "r_mean_se": row.get("r_mean_se"),
-           "r_sigma": row["r_sigma"], "baseline_r_mean": {r["case"]: r for r in res["rows"]}["2s"]["r_mean"]}
+           "r_sigma": row["r_sigma"], "baseline_r_mean": {r["case"]: r for r in res["rows"]}["2s"]["r_mean"],
+           "tau_bias_sigma": row.get("tau_bias_sigma"), "tau_bias_sigma_se": row.get("tau_bias_sigma_se")}
     print(json.dumps(out, indent=1))
     (args.out / "swap_summary.json").write_text(json.dumps(out, indent=1) + "\n")
 
