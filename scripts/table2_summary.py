@@ -132,9 +132,8 @@ def markdown(rows: list[dict], ens: dict, alt_realizations: int | None = None) -
         else:
             cells += ["—", "—", "—"]
         tau_row = r1 or r0  # the paper's tau column: skies at r = 0.1 and tau = 0.1
-        tau_se = tau_row.get("tau_mean_se")
-        cells += [_pm(tau_row.get("tau_mean"), tau_se) if tau_row.get("tau_mean") is not None else "—",
-                  _pm(tau_row.get("paper_tau_mean"), tau_row.get("paper_tau_sigma")) if tau_row.get("paper_tau_mean") else "—",
+        cells += [_pm(tau_row.get("tau_mean"), tau_row.get("tau_mean_se")),
+                  _pm(tau_row.get("paper_tau_mean"), tau_row.get("paper_tau_sigma")),
                   _bias(tau_row.get("tau_bias_sigma"), tau_row.get("tau_bias_sigma_se")),
                   _paper_bias(tau_row.get("paper_tau_bias_sigma"))]
         out.append("| " + " | ".join(cells) + " |")

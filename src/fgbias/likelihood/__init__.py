@@ -10,6 +10,8 @@
 
 # Names are imported on first use (PEP 562): registering ``fgbias likelihood`` must not import
 # healpy and scipy for every command.
+from fgbias.lazy import lazy_exports
+
 _LAZY = {
     "PixelLikelihood": "fgbias.likelihood.pixlike",
     "default_r_grid": "fgbias.likelihood.pixlike",
@@ -25,13 +27,4 @@ _LAZY = {
 __all__ = sorted(_LAZY)
 
 
-def __getattr__(name: str):
-    if name in _LAZY:
-        import importlib
-
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY, __all__)

@@ -554,9 +554,8 @@ class PolynomialResidual:
         value = self.coef @ (d[None, :] ** p[:, None])
         out = x - xc
         if np.any(out != 0):
-            # d/dx of sum c_p d^p is sum p c_p d^(p-1); p = 0 contributes nothing
-            with np.errstate(divide="ignore", invalid="ignore"):
-                dpow = np.where(p[:, None] >= 1, d[None, :] ** np.maximum(p - 1, 0)[:, None], 0.0)
+            # d/dx of sum c_p d^p is sum p c_p d^(p-1) (the factor p removes a p = 0 term)
+            dpow = d[None, :] ** np.maximum(p - 1, 0)[:, None]
             value = value + (self.coef @ (p[:, None] * dpow)) * out[None, :]
         return value
 

@@ -469,9 +469,7 @@ class PixelLikelihood:
             progress(1)
             return np.stack([e_lnl - a_lnl[:, 0], e_quad - a_quad[:, 0]], axis=1)
 
-        fit = lowrank.fit_residual(fac.r0, lo, hi, diff)
-        del parts
-        return fit
+        return lowrank.fit_residual(fac.r0, lo, hi, diff)
 
     def _auto_r_grid(self, fac: _RFactor, y2: np.ndarray, points: int) -> np.ndarray:
         r_max, base = DEFAULT_R_MAX, points

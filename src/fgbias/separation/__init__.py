@@ -23,6 +23,8 @@ and files), :mod:`~fgbias.separation.cli` (``fgbias separate``),
 
 # Names are imported on first use (PEP 562), so that ``fgbias --help`` and the command-line
 # registration do not pay for healpy and scipy.
+from fgbias.lazy import lazy_exports
+
 _LAZY = {
     "DEFAULT_GRIDS": "fgbias.separation.exact",
     "GridSettings": "fgbias.separation.exact",
@@ -36,13 +38,4 @@ _LAZY = {
 __all__ = ["separate", "write_separation", "SeparationResult", "Samples", "GridSettings", "DEFAULT_GRIDS", "SAMPLERS"]
 
 
-def __getattr__(name: str):
-    if name in _LAZY:
-        import importlib
-
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY, __all__)

@@ -87,10 +87,7 @@ def normal_equations(cols: list[np.ndarray], wT: np.ndarray, wdT: np.ndarray, ra
     """
     cols = [_full(c, rank) for c in cols]
     u, c, p = wdT.shape
-    M = {}
-    for i in range(len(cols)):
-        for j in range(i + 1):
-            M[i, j] = _pair(cols[i], cols[j], wT)
+    M = _normal_matrix(cols, wT)
     b = []
     for col in cols:
         s = col.shape[1:-1]
@@ -99,10 +96,15 @@ def normal_equations(cols: list[np.ndarray], wT: np.ndarray, wdT: np.ndarray, ra
     return M, b
 
 
+def _normal_matrix(cols: list[np.ndarray], wT: np.ndarray) -> dict:
+    """The lower triangle ``(k, l) -> A_k^T W A_l`` (k >= l) of full-rank columns."""
+    return {(i, j): _pair(cols[i], cols[j], wT) for i in range(len(cols)) for j in range(i + 1)}
+
+
 def log_det_normal(cols: list[np.ndarray], wT: np.ndarray, rank: int) -> np.ndarray:
     """``ln|A^T W A|`` alone (U, *grid, Pw), NaN or -inf where it is singular (see :func:`normal_equations`)."""
     cols = [_full(c, rank) for c in cols]
-    M = {(i, j): _pair(cols[i], cols[j], wT) for i in range(len(cols)) for j in range(i + 1)}
+    M = _normal_matrix(cols, wT)
     with np.errstate(invalid="ignore", divide="ignore"):
         L, _ = cholesky(M, len(cols))
         return log_det(L, len(cols))
@@ -219,9 +221,8 @@ class Conditional:
         chi2 = self.chi2_min() if chi2 is None else chi2
         ld = self.log_det()  # (U, *grid, Pw)
         const = 0.5 * ((self.k - self.c) * LN2PI + self._grid(self.sum_ln_w))
-        if volume_power == 1.0:
-            return -0.5 * chi2 - 0.5 * ld + const
-        # 0 * ln|M| must stay NaN where M is singular (no density there either way)
+        # (0.5 * 1.0) is exactly 0.5: the flat prior's value is unchanged; and with c = 0 the
+        # product 0 * ln|M| stays NaN where M is singular (no density there either way)
         return -0.5 * chi2 - (0.5 * volume_power) * ld + const
 
     def cmb_mean(self) -> np.ndarray:

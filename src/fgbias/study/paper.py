@@ -192,12 +192,13 @@ def _r_columns(per: list[dict], base: list[dict] | None) -> dict:
     def avg(key: str) -> float:
         return float(np.mean([s[key] for s in per]))
 
+    # detached: zero outside the 1-sigma likelihood-ratio interval, L(0) < exp(-1/2) L_max
+    detached = float(np.mean([s["detection_sigma"] > 1.0 for s in per]))
+
     return {"r_mean": avg("mean"), "r_mean_se": _se([s["mean"] for s in per]), "r_sigma": avg("sigma"),
             "r_upper95": avg("upper95"), "r_ml": avg("ml"),
             "r_detection_sigma": avg("detection_sigma"),
-            "r_detached_fraction": float(np.mean([s["detection_sigma"] > 1.0 for s in per])),
-            # detached: zero outside the 1-sigma likelihood-ratio interval, L(0) < exp(-1/2) L_max
-            "r_detached": bool(np.mean([s["detection_sigma"] > 1.0 for s in per]) >= 0.5),
+            "r_detached_fraction": detached, "r_detached": detached >= 0.5,
             "r_bias_sigma": float(np.mean(rb)) if rb else None, "r_bias_sigma_se": _se(rb)}
 
 
