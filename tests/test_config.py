@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from fgbias import config
-from fgbias.config import CASE_ORDER, Prior, case_from_dict, case_ids, dump_toml, get_case, load_toml, with_overrides
+from fgbias.config import CASE_ORDER, EXTRA_CASES, Prior, case_from_dict, case_ids, dump_toml, get_case, load_toml, with_overrides
 from fgbias.errors import ConfigError
 from fgbias.instrument import combine, instrument_from_dict, load_instrument, preset_names
 from fgbias.seeds import STREAMS, stable_hash, stream
@@ -24,7 +24,8 @@ from fgbias.units import pixel_side_arcmin
 
 
 def test_every_table1_case_is_embedded() -> None:
-    assert case_ids() == CASE_ORDER
+    assert case_ids() == CASE_ORDER + EXTRA_CASES
+    assert EXTRA_CASES == ["F5", "G5", "H5", "I5"]
     assert CASE_ORDER == ["1", "2", "A", "B", "C", "D", "E", "F", "G", "H", "I", "F2", "G2", "F3", "F4", "H4"]
 
 
@@ -34,9 +35,12 @@ def test_cases_simulate_what_table1_says() -> None:
         assert sim.nside == 16 and sim.mask.kind == "p06like" and sim.mask.fsky == 0.74, cid
         assert sim.cmb.tau == 0.1 and sim.dust.pol_fraction == 0.04, cid
     # synchrotron: uniform -3, or the model-4 map for 2 and the prior-mismatch tests on its sky
-    for cid in ("1", "A", "B", "C", "D", "E", "H", "I", "H4"):
+    for cid in ("1", "A", "B", "C", "D", "E", "H", "I", "H4", "H5", "I5"):
         assert s[cid].synchrotron.beta == -3.0, cid
-    for cid in ("2", "F", "G", "F2", "G2", "F3", "F4"):
+    # F5-I5 simulate exactly what F-I do (only the model learns its priors)
+    for cid in ("F", "G", "H", "I"):
+        assert s[cid + "5"] == s[cid], cid
+    for cid in ("2", "F", "G", "F2", "G2", "F3", "F4", "F5", "G5"):
         assert s[cid].synchrotron.beta == "model4", cid
     assert s["C"].synchrotron.model == "curved_power_law" and s["C"].synchrotron.curvature == -0.3
     assert s["C"].synchrotron.nu0_ghz == 23.0
@@ -73,6 +77,12 @@ def test_cases_model_what_table1_says() -> None:
     assert sync["F4"] == sync["F"] and dust["H4"] == dust["H"] and sync["H4"] == sync["H"]
     assert m["F4"].nside_beta == m["H4"].nside_beta == 4
     assert all(mm.nside_beta is None and mm.amplitude_prior == "auto" for c, mm in m.items() if c not in ("F4", "H4"))
+    # F5-I5: F-I with the priors learned from the data, starting from F-I's; every other case fixed
+    for cid in ("F", "G", "H", "I"):
+        assert m[cid + "5"].index_prior == "empirical_bayes", cid
+        assert m[cid + "5"].model_copy(update={"index_prior": "fixed"}) == m[cid], cid
+        assert get_case(cid + "5").baseline == get_case(cid).baseline
+    assert all(mm.index_prior == "fixed" for c, mm in m.items() if c not in EXTRA_CASES)
     assert all(mm.freefree is None and mm.spinning_dust is None for mm in m.values())
 
 

@@ -406,11 +406,15 @@ def _embedded() -> dict[str, CaseConfig]:
 
 #: The paper's order of Table 1 / Table 2, then the variants of its discussion.
 CASE_ORDER = ["1", "2", "A", "B", "C", "D", "E", "F", "G", "H", "I", "F2", "G2", "F3", "F4", "H4"]
+#: Embedded cases beyond the paper that the default study leaves out (``fgbias paper --cases`` runs
+#: them): F5-I5 learn their index priors (issue 9, item 5), 100-200 exact-sampler passes each.
+EXTRA_CASES = ["F5", "G5", "H5", "I5"]
 
 
 def case_ids() -> list[str]:
     cases = _embedded()
-    return [c for c in CASE_ORDER if c in cases] + sorted(set(cases) - set(CASE_ORDER))
+    known = CASE_ORDER + EXTRA_CASES
+    return [c for c in known if c in cases] + sorted(set(cases) - set(known))
 
 
 def _resolve_paths(data: dict, base: Path) -> None:
