@@ -54,3 +54,34 @@ def test_identical_indices_drive_the_width_to_its_floor():
         info, _ = _check(res, wide, name, mu, 0.0)
         assert info["sigma"] < 2 * S_MIN
     assert dg["log_evidence_learned_minus_fixed"] > 10
+
+
+def test_tabulated_evidence_reproduces_the_exact_optimization():
+    """The fast route (one exact run, ln L_u tabulated) against every candidate run exactly."""
+    from fgbias.separation.hierarchical import learn_index_prior
+
+    sky = synthetic_sky(4, seed=51, beta_s=("normal", -2.8, 0.15), beta_d=("normal", 1.7, 0.2),
+                        sync_range_uk=(3.0, 30.0), dust_range_uk=(3.0, 30.0))
+    model = ModelConfig(index_prior="empirical_bayes")
+    _, tab = learn_index_prior(model, sky.observation, method="tabulated")
+    _, ex = learn_index_prior(model, sky.observation, method="exact")
+    for name, p in ex["parameters"].items():
+        q = tab["parameters"][name]
+        print(f"\n{name}: exact {p['mean']:+.5f} +- {p['sigma']:.5f}, tabulated {q['mean']:+.5f} +- {q['sigma']:.5f}")
+        # the optimizer's own tolerance is 1e-3 in the hyperparameters
+        assert abs(p["mean"] - q["mean"]) < 2e-3 and abs(p["sigma"] - q["sigma"]) < 2e-3
+    # the tabulated ln Z at the learned and the fixed prior, against the exact sampler's
+    assert abs(tab["tabulated_minus_exact_learned"]) < 0.05 and abs(tab["tabulated_minus_exact_fixed"]) < 0.05
+    assert abs(tab["log_evidence_learned"] - ex["log_evidence_learned"]) < 0.05
+    assert tab["evidence_method"] == "tabulated" and ex["evidence_method"] == "exact"
+
+
+def test_unknown_method_is_refused_before_any_computation():
+    import pytest
+
+    from fgbias.errors import ConfigError
+    from fgbias.separation.hierarchical import learn_index_prior
+
+    sky = synthetic_sky(4, seed=51)
+    with pytest.raises(ConfigError, match="unknown empirical-Bayes method"):
+        learn_index_prior(ModelConfig(index_prior="empirical_bayes"), sky.observation, method="newton")
