@@ -71,26 +71,45 @@ def one(case, model, r: float, seed: int, realization: int, nside_beta: int, do_
     return row
 
 
-def summarize(rows: list[dict]) -> str:
+def summarize(rows: list[dict], r_input: float = 0.1) -> str:
+    """Markdown: per (test, Nside_beta) the acceptance quantities, mean +- SE over realizations.
+
+    ``far3``: the pooled count against the chance rate 0.0027 with its Poisson probability of at
+    least that many; ``rms - per pixel``: the paired difference from the per-pixel fit of the same
+    realization (negative: the patch fit is better); ``r bias``: (mean r_ML - r_input) / mean sigma,
+    with its standard error.
+    """
+    from scipy.stats import poisson
+
     keys = sorted({(r["test"], r["nside_beta"]) for r in rows}, key=lambda k: (k[0], k[1]))
-    lines = ["| test | Nside_beta | prior | N | near bound (units) | frac > 3 sigma | rms Q (uK) | rms U (uK) | r (mean +- SE) | sigma_r |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    pix = {(r["test"], r["realization"]): r for r in rows if r["nside_beta"] == max(x["nside_beta"] for x in rows)}
+    lines = ["| test | Nside_beta | prior | N | near bound (units) | > 3 sigma (pooled; P(>= k) by chance) | "
+             "rms Q − per pixel (uK) | rms U − per pixel (uK) | r_ML (mean ± SE) | sigma_r | r bias (sigma) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for t, nb in keys:
         sub = [r for r in rows if r["test"] == t and r["nside_beta"] == nb]
         n = len(sub)
 
-        def ms(k, fmt="{:.3f}"):
-            v = np.array([r[k] for r in sub if r.get(k) is not None], dtype=float)
+        def ms(vals, fmt="{:+.3f}"):
+            v = np.asarray([x for x in vals if x is not None], dtype=float)
             if v.size == 0:
                 return "-"
             se = v.std(ddof=1) / np.sqrt(v.size) if v.size > 1 else float("nan")
-            return (fmt + " ± " + fmt).format(v.mean(), se)
+            return (fmt + " ± " + fmt.replace("+", "")).format(v.mean(), se)
 
         nz = sum(r["n_z"] for r in sub)
         nf = sum(r["n_far3"] for r in sub)
+        p_chance = float(poisson.sf(nf - 1, 0.0027 * nz)) if nf > 0 else 1.0
+        dq = [r["rms_q"] - pix[(t, r["realization"])]["rms_q"] for r in sub if (t, r["realization"]) in pix]
+        du = [r["rms_u"] - pix[(t, r["realization"])]["rms_u"] for r in sub if (t, r["realization"]) in pix]
+        r_ml = np.array([r["r_ml"] for r in sub if r.get("r_ml") is not None], dtype=float)
+        sig = np.array([r["r_sigma"] for r in sub if r.get("r_sigma") is not None], dtype=float)
+        bias = "-"
+        if r_ml.size > 1:
+            bias = f"{(r_ml.mean() - r_input) / sig.mean():+.2f} ± {r_ml.std(ddof=1) / np.sqrt(r_ml.size) / sig.mean():.2f}"
         lines.append(f"| {t} | {nb} | {sub[0]['amplitude_prior']} | {n} | {sum(r['near_bound'] for r in sub)} of "
-                     f"{sum(r['n_units'] for r in sub)} | {nf}/{nz} = {nf / nz:.4f} (chance 0.0027) | {ms('rms_q')} | "
-                     f"{ms('rms_u')} | {ms('r_ml')} | {ms('r_sigma')} |")
+                     f"{sum(r['n_units'] for r in sub)} | {nf}/{nz} = {nf / nz:.4f} (expected {0.0027 * nz:.1f}; "
+                     f"P = {p_chance:.2f}) | {ms(dq)} | {ms(du)} | {ms(r_ml, '{:.4f}')} | {sig.mean():.4f} | {bias} |")
     return "\n".join(lines)
 
 
@@ -135,7 +154,7 @@ def main(argv=None) -> int:
                 rows.append(row)
                 print(json.dumps(row), flush=True)
                 out.write_text(json.dumps({"args": vars(a), "rows": rows}, indent=1))
-    print(summarize(rows))
+    print(summarize(rows, a.r_input))
     return 0
 
 

@@ -16,7 +16,7 @@ def paper_cmd(
     quick: Annotated[bool, typer.Option("--quick", help="reduced run at Nside 8 (a few minutes)")] = False,
     realizations: Annotated[int, typer.Option("--realizations", help="independent seeds per case")] = 1,
     seed: Annotated[int, typer.Option("--seed", help="base seed")] = 2012,
-    cases: Annotated[Optional[str], typer.Option("--cases", help="comma-separated case ids (default: all 14)")] = None,
+    cases: Annotated[Optional[str], typer.Option("--cases", help="comma-separated case ids (default: the 16 of Table 1 and section 5.1; F5-I5 only when named)")] = None,
     nside: Annotated[Optional[int], typer.Option("--nside", help="override the Nside (default 16; 8 with --quick)")] = None,
     sampler: Annotated[str, typer.Option("--sampler", help="separation sampler: exact or gibbs")] = "exact",
     executor: Annotated[str, typer.Option("--executor", help="local, serial, dask or mpi")] = "local",

@@ -28,7 +28,8 @@ GROUPS = {
     "r_wrong_model.png": ("Incorrect model (paper Fig. 1)", ["1", "A", "B", "C"]),
     "r_extra_components.png": ("Extra components (paper Fig. 2)", ["1", "D", "E"]),
     "r_priors.png": ("Incorrect priors (paper Fig. 4)", ["2", "F", "G", "1", "H", "I"]),
-    "r_mitigation.png": ("Mitigation (paper Fig. 5)", ["2", "F", "F2", "F3", "F4", "G", "G2", "1", "H", "H4"]),
+    "r_mitigation.png": ("Mitigation (paper Fig. 5)", ["2", "F", "F2", "F3", "F4", "F5", "G", "G2", "G5", "1", "H", "H4",
+                                                        "H5", "I5"]),
 }
 
 
@@ -36,8 +37,10 @@ GROUPS = {
 #: one of its mismatch cases was run (a subset run draws no empty or baseline-only panel).
 PANELS = {
     "r_priors.png": [("synchrotron prior", ["2", "F", "G"]), ("dust prior", ["1", "H", "I"])],
-    # F4, H4: indices on Nside-4 patches, the paper's "larger pixels" (issue 9)
-    "r_mitigation.png": [("synchrotron prior", ["2", "F", "F2", "F3", "F4", "G", "G2"]), ("dust prior", ["1", "H", "H4"])],
+    # F4, H4: indices on Nside-4 patches, the paper's "larger pixels"; F5-I5: index priors learned
+    # from the data (issue 9; drawn when run, e.g. fgbias paper --cases 1,2,F,F5)
+    "r_mitigation.png": [("synchrotron prior", ["2", "F", "F2", "F3", "F4", "F5", "G", "G2", "G5"]),
+                         ("dust prior", ["1", "H", "H4", "H5", "I", "I5"])],
 }
 BASELINES = ("1", "2")
 
