@@ -117,3 +117,38 @@ def test_near_bound_definition():
     assert out["units_near_bound"] == 3
     assert out["units_near_bound_by_parameter"] == {"synchrotron_beta_Q": 2, "synchrotron_beta_U": 0,
                                                     "dust_beta_Q": 1, "dust_beta_U": 1}
+
+
+@pytest.mark.parametrize("realizations", [1, pytest.param(5, marks=pytest.mark.slow)])
+def test_patches_acceptance_small(realizations):
+    """CI-sized version of issue 9's acceptance ensembles (the Nside-16 ones: docs/patches.md).
+
+    Test 1 (uniform indices) at Nside 8 (one realization; five in the slow variant), indices on Nside-1 and Nside-2
+    patches with the default (Jeffreys) amplitude prior: no unit's posterior-mean index within one
+    prior sigma of a support bound, no more 3-sigma outliers than chance allows (truth -3 and 1.5
+    everywhere), and a CMB residual no worse than the per-pixel fit's in Q and in U.
+    """
+    from scipy.stats import poisson
+
+    from fgbias.sky.simulate import simulate
+
+    case = get_case("1")
+    n_far, n_z = 0, 0
+    for k in range(realizations):
+        sky = simulate(case, 0.1, 2012, nside=8, realization=k)
+        keep = sky.mask > 0.5
+        pix = separate(sky.observation, case.model, n_samples=0)
+        rms_pix = np.sqrt(np.mean((pix.cmb.mean - sky.cmb)[:, keep] ** 2, axis=1))
+        for nb in (1, 2):
+            res = separate(sky.observation, case.model.model_copy(update={"nside_beta": nb}), n_samples=0)
+            assert res.model.amplitude_prior.name == "jeffreys"
+            assert res.diagnostics["units_near_bound"] == 0, (k, nb)
+            post = res.posterior
+            truth = np.array([-3.0, 1.5])
+            z = (post.beta_mean - truth) / np.sqrt(np.diagonal(post.beta_cov, axis1=1, axis2=2))
+            n_far += int(np.sum(np.abs(z) > 3))
+            n_z += z.size
+            rms = np.sqrt(np.mean((res.cmb.mean - sky.cmb)[:, keep] ** 2, axis=1))
+            assert np.all(rms <= rms_pix * 1.02), (k, nb, rms, rms_pix)
+    # at least this many outliers happens by chance with probability > 1%
+    assert poisson.sf(n_far - 1, 0.0027 * n_z) > 0.01 if n_far else True
