@@ -43,7 +43,8 @@ def test_first_screen_says_what_was_run(subset_run):
     assert f"Hand-off to the likelihood {cfg.noise[0]}" in head
     assert "QUICK" in head and f"Quick run at Nside {cfg.nside}" in head
     wall = res["timings"]["total_wall_s"]
-    assert re.search(r"Wall time of this run \d+ s", head) and wall > 0
+    # seconds below two minutes, minutes above (a loaded machine can take longer)
+    assert re.search(r"Wall time of this run [0-9.]+ (s|min)", head) and wall > 0
     assert "Cases 2: 1, A" in head
 
 
