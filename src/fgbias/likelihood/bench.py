@@ -155,7 +155,14 @@ def run_nside32(quick: bool = False) -> dict:
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     if proc.returncode != 0:
-        return {"nside": nside, "failed": proc.stderr.strip().splitlines()[-1:] or ["no output"]}
+        # a negative code is the signal that ended the child (-11: SIGSEGV, -9: SIGKILL, e.g. the
+        # out-of-memory killer); say which, since such a child leaves no Python traceback
+        import signal
+
+        why = (f"killed by {signal.Signals(-proc.returncode).name}" if proc.returncode < 0
+               else f"exit status {proc.returncode}")
+        return {"nside": nside, "failed": proc.stderr.strip().splitlines()[-1:] or ["no output"],
+                "returncode": proc.returncode, "why": why, "wall_s": time.perf_counter() - t0}
     res = json.loads(proc.stdout.strip().splitlines()[-1])
     res.update(load_average_1min=float(load), wall_s=time.perf_counter() - t0,
                peak_gbytes=res["peak_rss_bytes"] / 1e9, target_peak_gbytes=TARGET_PEAK_BYTES / 1e9,
