@@ -259,3 +259,22 @@ def test_likelihoods_print_nothing_off_a_terminal(geometry, capsys):
     lik.r_curve()
     out = capsys.readouterr()
     assert out.err == "" and out.out == ""
+
+
+def test_large_cholesky_runs_on_one_blas_thread(monkeypatch):
+    """Above SINGLE_THREAD_CHOLESKY_N the factor is taken on one BLAS thread (scipy's bundled
+    OpenBLAS segfaults in multithreaded dpotrf at n = 18,200): same factor, thread count restored."""
+    from threadpoolctl import threadpool_info
+
+    from fgbias.errors import FgbiasError
+    from fgbias.likelihood import lowrank
+
+    rng = np.random.default_rng(3)
+    x = rng.standard_normal((60, 60))
+    a = x @ x.T + 60 * np.eye(60)
+    ref = np.linalg.cholesky(a)
+    before = [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"]
+    monkeypatch.setattr(lowrank, "SINGLE_THREAD_CHOLESKY_N", 10)
+    got = lowrank._cholesky(a.copy(), "test", lambda what, n: FgbiasError(what))
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12)
+    assert [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"] == before

@@ -231,10 +231,23 @@ def _truncate(cl: np.ndarray, l_cut: int, high: bool) -> np.ndarray:
     return out
 
 
+#: Above this order a Cholesky runs on one BLAS thread: the multithreaded dpotrf of the OpenBLAS
+#: that scipy bundles (0.3.31 on the reference machine) segfaults on large matrices (n = 18,200 on
+#: 2 threads: SIGSEGV inside libscipy_openblas, the Nside-32 likelihood's first factorization;
+#: on 1 thread the same matrix factors correctly in 36 s).  n = 4546 (Nside 16) is fine on 2
+#: threads; the threshold between is not located, so it is set at 2^13, above every Nside-16 case.
+SINGLE_THREAD_CHOLESKY_N = 8192
+
+
 def _cholesky(a: np.ndarray, what: str, not_pd: Callable[[str, int], FgbiasError]) -> np.ndarray:
     try:
         # a is symmetric, so a.T is the same matrix in Fortran order, which LAPACK factors in
         # place (a C-ordered argument would be copied first: 2.6 GB at Nside 32); U^T = L
+        if a.shape[0] > SINGLE_THREAD_CHOLESKY_N:
+            from threadpoolctl import threadpool_limits
+
+            with threadpool_limits(limits=1, user_api="blas"):
+                return sla.cholesky(a.T, lower=False, overwrite_a=True, check_finite=False).T
         return sla.cholesky(a.T, lower=False, overwrite_a=True, check_finite=False).T
     except np.linalg.LinAlgError:
         raise not_pd(what, a.shape[0]) from None
