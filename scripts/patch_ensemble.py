@@ -82,7 +82,8 @@ def summarize(rows: list[dict], r_input: float = 0.1) -> str:
     from scipy.stats import poisson
 
     keys = sorted({(r["test"], r["nside_beta"]) for r in rows}, key=lambda k: (k[0], k[1]))
-    pix = {(r["test"], r["realization"]): r for r in rows if r["nside_beta"] == max(x["nside_beta"] for x in rows)}
+    finest = max(r["nside_beta"] for r in rows)  # the per-pixel fit
+    pix = {(r["test"], r["realization"]): r for r in rows if r["nside_beta"] == finest}
     lines = ["| test | Nside_beta | prior | N | near bound (units) | > 3 sigma (pooled; P(>= k) by chance) | "
              "rms Q − per pixel (uK) | rms U − per pixel (uK) | r_ML (mean ± SE) | sigma_r | r bias (sigma) |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]

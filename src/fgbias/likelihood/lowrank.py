@@ -76,6 +76,7 @@ inverse.  All quantities in uK_CMB (maps) and uK_CMB^2 (covariances, spectra).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import math
 import time
@@ -239,16 +240,21 @@ def _truncate(cl: np.ndarray, l_cut: int, high: bool) -> np.ndarray:
 SINGLE_THREAD_CHOLESKY_N = 8192
 
 
+def _blas_guard(n: int):
+    """One BLAS thread for a factorization of order ``n`` above :data:`SINGLE_THREAD_CHOLESKY_N`."""
+    if n <= SINGLE_THREAD_CHOLESKY_N:
+        return contextlib.nullcontext()
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 def _cholesky(a: np.ndarray, what: str, not_pd: Callable[[str, int], FgbiasError]) -> np.ndarray:
     try:
         # a is symmetric, so a.T is the same matrix in Fortran order, which LAPACK factors in
         # place (a C-ordered argument would be copied first: 2.6 GB at Nside 32); U^T = L
-        if a.shape[0] > SINGLE_THREAD_CHOLESKY_N:
-            from threadpoolctl import threadpool_limits
-
-            with threadpool_limits(limits=1, user_api="blas"):
-                return sla.cholesky(a.T, lower=False, overwrite_a=True, check_finite=False).T
-        return sla.cholesky(a.T, lower=False, overwrite_a=True, check_finite=False).T
+        with _blas_guard(a.shape[0]):
+            return sla.cholesky(a.T, lower=False, overwrite_a=True, check_finite=False).T
     except np.linalg.LinAlgError:
         raise not_pd(what, a.shape[0]) from None
 
