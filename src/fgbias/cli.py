@@ -87,6 +87,7 @@ def _register_optional() -> None:
     for module, attr, name in (
         ("fgbias.separation.cli", "separate_cmd", "separate"),
         ("fgbias.likelihood.cli", "likelihood_cmd", "likelihood"),
+        ("fgbias.likelihood.joint_cli", "joint_cmd", "joint"),
         ("fgbias.study.cli", "paper_cmd", "paper"),
     ):
         try:

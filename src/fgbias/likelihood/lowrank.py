@@ -52,7 +52,10 @@ was dropped is a sum of many weak, nearly linear modes.  So:
    exact) through dense values (one Cholesky of ``S + N`` each) at nested points of the fit
    range (:data:`NODE_FRACTIONS`): the middle, the ends, then the quarter points.  The fit
    range (:func:`fit_range`) is the union of the posterior's +-3.5 sigma and the region where
-   the low-rank ln L is within :data:`RANGE_DLNL` = 6 of its maximum: a skewed r likelihood
+   the low-rank ln L is within :data:`RANGE_DLNL` = 6 of its maximum, on the prior's range
+   (r >= 0: the log singularity of ln det at r_min < 0 makes the residual non-polynomial near
+   it, and nodes down to r_min / 4 took 8 dense values on the benchmark map where r >= 0 takes
+   4; below 0 the residual continues linearly from the exact anchor r_0 = 0): a skewed r likelihood
    (ML 0.085, sigma 0.045 at input 0.1) has its ``ln L >= max - 4.5`` region, where the
    acceptance bound is stated, reaching 0.28 while mean + 3.5 sigma is 0.26, and a polynomial
    of degree 7 fitted on the shorter range was off by 0.2 in ln L at 0.28 (and by 8 at 0.4).

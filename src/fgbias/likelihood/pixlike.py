@@ -444,11 +444,15 @@ class PixelLikelihood:
             pos = values >= 0
             a, b = lowrank.fit_range(values[pos], lnl[pos])
             lo, hi = min(lo, a), max(hi, b)
-        # S + N stays positive definite down to r_min, but near it the dense and low-rank
-        # ln det both have a log singularity, at slightly different r, and the residual stops
-        # being polynomial (a degree-8 fit on [-0.02, 0.35] misses by 2e-3 at Nside 16, on
-        # [-0.006, 0.35] by 5e-5): nodes stay above r_min / 4, the continuation is linear below
-        lo = max(lo, 0.25 * fac.r_min)
+        # the fit range is where the posterior lives, r >= 0 (the prior): S + N stays positive
+        # definite down to r_min < 0, but near it the dense and low-rank ln det both have a log
+        # singularity, at slightly different r, so the residual is far from polynomial on the
+        # negative side (a degree-8 fit on [-0.02, 0.35] missed by 2e-3 at Nside 16), and even
+        # its nearness slows the convergence on [0, hi]: with nodes down to r_min / 4 the bench
+        # map needed 8 dense values, from r = 0 (the exact anchor) 4.  Below 0 the residual is
+        # continued linearly from the anchor; that curve serves only the maximum-likelihood r of
+        # a sky whose ML is negative (tested against the dense one)
+        lo = max(lo, 0.0)
 
         parts = None
         if self.n <= DENSE_NODE_CACHE_N:
