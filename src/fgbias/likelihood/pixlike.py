@@ -574,7 +574,10 @@ class PixelLikelihood:
         w2 = self._window2()
         d = [basis.variances(ee, bb, w2) for ee, bb in spectra]
         lnl, quad = lowrank.low_rank_tau(fixed, basis, d, data, _not_pd, progress)
-        del fixed
+        # fixed now holds its Cholesky factor, which nothing references any more: its memory is
+        # refilled by every dense node (a fresh n x n array costs more than its assembly where
+        # the machine backs new pages lazily: 0.4 s against 0.16 s at Nside 16 on the reference VM)
+        buf = fixed
         # the truncation residual, fitted and checked on dense values about the posterior
         lo, hi = math.inf, -math.inf
         for row in lnl:
@@ -587,7 +590,10 @@ class PixelLikelihood:
 
         def diff(x: float) -> np.ndarray:
             j = index[x]
-            e_lnl, e_quad = self._dense_at(r, x, data)
+            scalar, tensor = self._spectra(x)
+            cov = self._add_noise(self.geometry.covariance(scalar.ee + r * tensor.ee, scalar.bb + r * tensor.bb,
+                                                           self.pixwin, out=buf))
+            e_lnl, e_quad = self._dense_at(r, x, data, cov)
             progress(0)
             return np.stack([e_lnl - lnl[:, j], e_quad - quad[:, j]], axis=1)
 
