@@ -69,7 +69,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg as sla
-from scipy.linalg import lapack
 
 from fgbias.errors import FgbiasError
 
@@ -199,8 +198,8 @@ def _draw_nodes(lnw: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.argmax(lnw + g, axis=1)
 
 
-def _draw_all(prob: JointProblem, lnws: list, rng: np.random.Generator) -> list:
-    return [_draw_nodes(l, rng) for l in lnws]
+def _not_pd(what: str, n: int) -> FgbiasError:
+    return FgbiasError(f"{what} is not positive definite (n = {n})")
 
 
 def _gather(prob: JointProblem, nodes: list) -> tuple[np.ndarray, np.ndarray]:
@@ -229,25 +228,23 @@ def _beta_given_s(prob: JointProblem, s: np.ndarray, rng: np.random.Generator) -
 
 
 class _Conditional:
-    """``p(r | beta, d)`` on the r grid, and ``C(r)^-1`` for the s step."""
+    """``p(r | beta, d)`` on the r grid, and ``C(r)^-1`` for the s step.
+
+    The factorization is the pixel likelihood's dense one
+    (:func:`fgbias.likelihood.pixlike.dense_r_factor`), into the chain's two work buffers.
+    """
 
     def __init__(self, prob: JointProblem, m: np.ndarray, nv: np.ndarray, work: tuple[np.ndarray, np.ndarray]):
+        from fgbias.likelihood.pixlike import dense_r_factor
+
         a, b = work
         np.copyto(a, prob.s_scalar)
         a[np.diag_indices(prob.n)] += nv
-        try:
-            # symmetric: a.T is the same matrix in Fortran order, factored in place
-            self.chol = sla.cholesky(a.T, lower=False, overwrite_a=True, check_finite=False).T
-        except np.linalg.LinAlgError:
-            raise FgbiasError("joint chain: S_scalar + N_beta is not positive definite") from None
         np.copyto(b, prob.s_tensor)
-        k, info = lapack.dsygst(b.T, self.chol, itype=1, lower=1, overwrite_a=1)
-        if info != 0:  # pragma: no cover - only on invalid arguments
-            raise RuntimeError(f"LAPACK dsygst failed with info={info}")
-        self.lam, self.vec = sla.eigh(k, lower=True, overwrite_a=True, check_finite=False, driver="evd")
-        self.lam = np.maximum(self.lam, 0.0)  # S_tensor is PSD: round-off below 0
-        z = sla.solve_triangular(self.chol, m, lower=True, check_finite=False)
-        self.g2 = (self.vec.T @ z) ** 2
+        fac = dense_r_factor(a, b, prob.tau, "joint chain: S_scalar + N_beta", not_pd=_not_pd)
+        self.chol, self.vec = fac.chol, fac.vecs
+        self.lam = np.maximum(fac.lam, 0.0)  # S_tensor is PSD: round-off below 0
+        self.g2 = fac.project(m) ** 2
 
     def log_density(self, r: np.ndarray) -> np.ndarray:
         """``ln N(m; 0, S(r) + N)`` up to a constant, for r (R,) >= 0."""
@@ -319,8 +316,8 @@ def run_joint(prob: JointProblem, n_iter: int = 200, burn_in: int = 40, chains: 
     # chain 0 starts at every unit's posterior mode, the others from independent draws of
     # pi_u (over-dispersed: in low signal-to-noise units they scatter by the prior width)
     rngs = [stream(seed, "likelihood", realization, "joint", c) for c in range(chains)]
-    starts = [[np.argmax(g.lnq, axis=1) for g in prob.groups] if c == 0 else
-              _draw_all(prob, [g.lnq for g in prob.groups], rngs[c]) for c in range(chains)]
+    starts = [[np.argmax(g.lnq, axis=1) if c == 0 else _draw_nodes(g.lnq, rngs[c]) for g in prob.groups]
+              for c in range(chains)]
     rgrid = _r_grid(r_max, r_step)
     t_setup = time.perf_counter() - t0
     keep_p = np.zeros(rgrid.size)

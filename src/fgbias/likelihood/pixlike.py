@@ -96,6 +96,26 @@ def _cholesky(a: np.ndarray, what: str) -> np.ndarray:
 _logdet = lowrank._logdet
 
 
+def dense_r_factor(a: np.ndarray, s_tensor: np.ndarray, tau: float, what: str = "S_scalar + N",
+                   t0: float | None = None, not_pd: Callable[[str, int], FgbiasError] | None = None) -> _RFactor:
+    """The exact O(n)-per-r factor of ``A + r S_tensor``: ``A = L L^T`` and the eigenpairs of
+    ``L^-1 S_tensor L^-T``.
+
+    Both arguments (n, n, uK_CMB^2) are overwritten: ``a`` (``S_scalar + N``) by ``L``,
+    ``s_tensor`` by the eigenvectors.  ``not_pd`` builds the error raised if ``a`` is not
+    positive definite (default: this module's message).
+    """
+    t0 = time.perf_counter() if t0 is None else t0
+    chol = lowrank._cholesky(a, what, not_pd or _not_pd)
+    # K = L^-1 S_t L^-T (LAPACK sygst: one reduction, n^3 flops, lower triangle referenced)
+    # (S_t is symmetric, so its transpose is the same matrix in Fortran order: no copy)
+    k, info = lapack.dsygst(s_tensor.T, chol, itype=1, lower=1, overwrite_a=1)
+    if info != 0:  # pragma: no cover - only on invalid arguments
+        raise RuntimeError(f"LAPACK dsygst failed with info={info}")
+    lam, vecs = sla.eigh(k, lower=True, driver="evd", overwrite_a=True, check_finite=False)
+    return _RFactor(tau, chol, lam, vecs, _logdet(chol), time.perf_counter() - t0)
+
+
 @dataclass(frozen=True, eq=False)
 class _RFactor:
     """Everything the O(n) r likelihood needs at one tau: ``L``, eigenpairs, ``ln det A``."""
@@ -274,10 +294,10 @@ class PixelLikelihood:
             s += self._noise_dense
         return s
 
-    def total_covariance(self, r: float = 0.0, tau: float = 0.1) -> np.ndarray:
-        """``S(r, tau) + N`` (n, n) in uK_CMB^2."""
+    def total_covariance(self, r: float = 0.0, tau: float = 0.1, out: np.ndarray | None = None) -> np.ndarray:
+        """``S(r, tau) + N`` (n, n) in uK_CMB^2, written into ``out`` when given."""
         scalar, tensor = self._spectra(self._check_tau(tau))
-        s = self.geometry.covariance(scalar.ee + r * tensor.ee, scalar.bb + r * tensor.bb, self.pixwin)
+        s = self.geometry.covariance(scalar.ee + r * tensor.ee, scalar.bb + r * tensor.bb, self.pixwin, out=out)
         return self._add_noise(s)
 
     def log_likelihood(self, r: float = 0.0, tau: float = 0.1, maps=None) -> tuple[np.ndarray, np.ndarray]:
@@ -323,16 +343,7 @@ class PixelLikelihood:
         t0 = time.perf_counter()
         scalar, tensor = self._spectra(tau)
         s_scalar, s_tensor = self.geometry.covariances([(scalar.ee, scalar.bb), (tensor.ee, tensor.bb)], self.pixwin)
-        chol = _cholesky(self._add_noise(s_scalar), f"r=0, tau={tau:g}")
-        del s_scalar
-        # K = L^-1 S_t L^-T (LAPACK sygst: one reduction, n^3 flops, lower triangle referenced)
-        # (S_t is symmetric, so its transpose is the same matrix in Fortran order: no copy)
-        k, info = lapack.dsygst(s_tensor.T, chol, itype=1, lower=1, overwrite_a=1)
-        if info != 0:  # pragma: no cover - only on invalid arguments
-            raise RuntimeError(f"LAPACK dsygst failed with info={info}")
-        del s_tensor
-        lam, vecs = sla.eigh(k, lower=True, driver="evd", overwrite_a=True, check_finite=False)
-        return _RFactor(tau, chol, lam, vecs, _logdet(chol), time.perf_counter() - t0)
+        return dense_r_factor(self._add_noise(s_scalar), s_tensor, tau, f"r=0, tau={tau:g}", t0)
 
     def r_curve(self, r_grid=None, tau: float = 0.1, points: int = DEFAULT_R_POINTS) -> LikelihoodCurve:
         """Exact ln L(r) at fixed tau for the instance's map; see :meth:`r_curves`."""
@@ -590,10 +601,7 @@ class PixelLikelihood:
 
         def diff(x: float) -> np.ndarray:
             j = index[x]
-            scalar, tensor = self._spectra(x)
-            cov = self._add_noise(self.geometry.covariance(scalar.ee + r * tensor.ee, scalar.bb + r * tensor.bb,
-                                                           self.pixwin, out=buf))
-            e_lnl, e_quad = self._dense_at(r, x, data, cov)
+            e_lnl, e_quad = self._dense_at(r, x, data, self.total_covariance(r, x, out=buf))
             progress(0)
             return np.stack([e_lnl - lnl[:, j], e_quad - quad[:, j]], axis=1)
 
