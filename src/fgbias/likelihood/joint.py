@@ -66,6 +66,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 import scipy.linalg as sla
@@ -107,6 +108,17 @@ class UnitGroup:
             raise FgbiasError("joint problem: inconsistent unit arrays")
         if np.any(self.cv[np.isfinite(self.lnq)] <= 0):
             raise FgbiasError("joint problem: a CMB conditional variance is not positive")
+
+    @cached_property
+    def ln_cv(self) -> np.ndarray:
+        """``ln cv`` (computed once: the ``beta | s`` step needs it every iteration)."""
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.log(self.cv)
+
+    @cached_property
+    def pos_safe(self) -> np.ndarray:
+        """``pos`` with the masked elements pointed at element 0 (their terms are dropped)."""
+        return np.where(self.pos >= 0, self.pos, 0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -219,9 +231,9 @@ def _beta_given_s(prob: JointProblem, s: np.ndarray, rng: np.random.Generator) -
     out = []
     for g in prob.groups:
         ok = g.pos >= 0
-        se = s[np.where(ok, g.pos, 0)][:, None, :]  # (Ug, 1, P)
+        se = s[g.pos_safe][:, None, :]  # (Ug, 1, P)
         with np.errstate(invalid="ignore"):
-            term = -0.5 * ((se - g.cm) ** 2 / g.cv + np.log(g.cv))
+            term = -0.5 * ((se - g.cm) ** 2 / g.cv + g.ln_cv)
         lnw = g.lnq + np.where(ok[:, None, :], term, 0.0).sum(axis=2)
         out.append(_draw_nodes(np.where(np.isfinite(g.lnq), lnw, -np.inf), rng))
     return out
