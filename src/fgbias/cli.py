@@ -185,6 +185,7 @@ def main(argv: list[str] | None = None) -> int:
       also prints the traceback.
     """
     from fgbias import io
+    from fgbias.memory import keep_freed_memory
     from fgbias.threads import configure_threads
 
     args = [str(a) for a in (sys.argv[1:] if argv is None else argv)]
@@ -194,6 +195,7 @@ def main(argv: list[str] | None = None) -> int:
     old_handlers = install_signal_handlers()
     try:
         configure_threads()  # FGBIAS_THREADS (fgbias.threads); a bad value is a user error
+        keep_freed_memory()  # glibc keeps freed n x n matrices for reuse (fgbias.memory)
         status = app(args=args, standalone_mode=False)
     except FgbiasError as exc:
         typer.echo(f"fgbias: error: {exc}", err=True)

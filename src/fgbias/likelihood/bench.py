@@ -12,6 +12,10 @@ separations) map with diagonal N:
                             ratio (dense / low-rank);
 ``tau_curve_s``             the tau likelihood on the 35 shipped values (target <= 3 s), with
                             ``dense.tau_curve_s`` and ``tau_ratio``;
+``*_curve_again_s``         the same low-rank curve again, on a new instance in the same process:
+                            the first call pages its n x n matrices in, which on the reference VM
+                            (whose free memory goes back to its host) costs up to 0.7 s per
+                            165 MB; a study worker pays that once (:mod:`fgbias.memory`);
 ``r_error``, ``tau_error``  max ``|Delta ln L|`` over the dense curve's 3-sigma range
                             (``ln L >= max - 4.5``), relative change of sigma and mean shift in
                             sigma, against the dense path (bounds 0.01, 1%);
@@ -107,6 +111,10 @@ def run(quick: bool = False) -> dict:
     for what in ("r", "tau"):
         cf, tf, cpu_f = _timed_curves(fast, what)
         cd, td, cpu_d = _timed_curves(dense, what)
+        # the same again on a new instance (nothing cached but the geometry and the harmonic
+        # basis): what each further map costs once this process has paged its memory in
+        _, t_again, _ = _timed_curves(PixelLikelihood(m, cov, mask), what)
+        out[f"{what}_curve_again_s"] = float(t_again)
         out[f"{what}_curve_s"] = float(tf)
         out[f"{what}_curve_cpu_s"] = float(cpu_f)
         out["dense"][f"{what}_curve_cpu_s"] = float(cpu_d)
@@ -150,7 +158,7 @@ def run_nside32(quick: bool = False) -> dict:
     """Nside 32 (Nside 16 with ``quick``) in a child process: times and peak resident memory."""
     nside = 16 if quick else 32
     load = os.getloadavg()[0]
-    code = f"from fgbias.likelihood.bench import _child; _child({nside})"
+    code = f"from fgbias.memory import keep_freed_memory; keep_freed_memory(); from fgbias.likelihood.bench import _child; _child({nside})"
     env = dict(os.environ, FGBIAS_PROGRESS="0")
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)

@@ -132,6 +132,9 @@ def execute_task(
     """
     if parent_pid is not None:
         end_with_parent(parent_pid)
+    from fgbias.memory import keep_freed_memory
+
+    keep_freed_memory()  # in every worker of every executor (fgbias.memory); once per process
     fn = import_function(func)
     final = Path(cache_root) / key
     inputs = {dep: Path(p) for dep, p in input_paths.items()}
