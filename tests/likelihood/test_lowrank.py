@@ -113,7 +113,7 @@ def test_default_r_likelihood_matches_dense_within_the_issue_bounds(geometry, si
         if cf.timing["method"] == "dense":
             assert np.array_equal(cf.lnl, cd.lnl)
             continue
-        assert cf.timing["check_dlnl"] <= lowrank.CHECK_FRACTION * lowrank.DLNL_TOLERANCE
+        assert cf.timing["check_dlnl"] <= lowrank.R_CHECK_FRACTION * lowrank.DLNL_TOLERANCE
         # exact (to round-off) at the fiducial r and at the nodes of the residual polynomial
         nodes = np.array(cf.timing["exact_at"])
         assert np.max(np.abs(cf.exact(nodes) - cd.exact(nodes))) < 1e-7
@@ -278,3 +278,44 @@ def test_large_cholesky_runs_on_one_blas_thread(monkeypatch):
     got = lowrank._cholesky(a.copy(), "test", lambda what, n: FgbiasError(what))
     np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12)
     assert [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"] == before
+
+
+def test_large_maps_share_one_workspace_for_the_factor_and_the_nodes(geometry, monkeypatch):
+    """Above SHARED_WORKSPACE_N (Nside 32) the r factor's Cholesky and the dense nodes share the
+    n x n workspace: the same curve, one matrix fewer, and a later call rebuilds the factor."""
+    from fgbias.likelihood import pixlike
+
+    mask = geometry[0]
+    m = white_noise_ensemble(NSIDE, 0.1, SIGMAS[0], 1, seed=31)[0]
+    cov = diagonal_cov(NSIDE, SIGMAS[0])
+    own = PixelLikelihood(m, cov, mask).r_curve()
+    assert own.timing["method"] == "low-rank"
+    monkeypatch.setattr(pixlike, "SHARED_WORKSPACE_N", 0)
+    lik = PixelLikelihood(m, cov, mask)
+    shared = lik.r_curve()
+    assert not lik._rfactors  # dropped before its L was overwritten
+    again = lik.r_curve()
+    # the tau likelihood takes the workspace too: a factor cached in it is not used afterwards
+    lik.r_factor(0.1)
+    lik.tau_curve(r=0.1)
+    assert not lik._rfactors
+    third = lik.r_curve()
+    for c in (shared, again, third):
+        assert c.timing["method"] == "low-rank"
+        assert np.array_equal(c.lnl, own.lnl)
+        assert np.array_equal(c.exact(own.values), own.exact(own.values))
+
+
+def test_quick_benchmark_runs_both_paths_side_by_side():
+    # `fgbias bench --quick --only likelihood`: low-rank and dense on one map, their ratio, the
+    # repeat on a new instance, and the errors against the dense path within the issue's bounds
+    from fgbias.likelihood.bench import run
+
+    out = run(quick=True)
+    assert out["n"] == 1136
+    for what in ("r", "tau"):
+        assert out[f"{what}_curve_s"] > 0 and out[f"{what}_curve_again_s"] > 0 and out["dense"][f"{what}_curve_s"] > 0
+        assert out[f"{what}_ratio"] == pytest.approx(out["dense"][f"{what}_curve_s"] / out[f"{what}_curve_s"])
+        err = out[f"{what}_error"]
+        assert err["max_abs_dlnl_3sigma"] <= lowrank.DLNL_TOLERANCE and abs(err["sigma_rel_change"]) <= 0.01
+    assert out["r_points"] >= 1000 and out["tau_points"] >= 35

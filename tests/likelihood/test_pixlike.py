@@ -141,6 +141,8 @@ def test_non_diagonal_covariances_match_brute_force():
         lik = PixelLikelihood(m, cov, mask)
         curve = lik.r_curve()
         dense = cov.dense(np.flatnonzero(mask))
+        # N is kept as its diagonal and off-diagonal entries, never as a dense n x n matrix
+        np.testing.assert_allclose(lik.noise, 0.5 * (dense + dense.T), rtol=0, atol=1e-15)
         for r in (0.0, 0.3):
             ref = _reference_lnl_nside(m, dense, mask, r, 0.1, nside)
             assert abs(curve.exact(np.array([r]))[0] - ref) < 1e-6

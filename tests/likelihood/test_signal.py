@@ -83,6 +83,29 @@ def test_wigner_route_on_a_masked_shuffled_pixel_set(spectra):
     assert _normalized_error(s, h) < 1e-8
 
 
+@pytest.mark.parametrize("nside, npix_used", [(4, None), (8, 300)])
+def test_compact_layout_of_large_maps_matches_the_harmonic_route(nside, npix_used, spectra, monkeypatch):
+    """Nside 32's layout (two angle arrays, Wigner tables recomputed in chunks), forced on small
+    maps: the same S as the harmonic route, coincident and antipodal pairs included (full sky)."""
+    import fgbias.likelihood.signal as sig
+
+    monkeypatch.setattr(sig, "ANGLE_BYTES", 0)
+    monkeypatch.setattr(sig, "TABLE_BYTES", 0)
+    monkeypatch.setattr(sig, "_TABLE_CHUNK", 1000)  # several chunks
+    monkeypatch.setattr(sig, "_BUILD_ROWS", 7)  # blocks that do not divide k
+    monkeypatch.setattr(sig, "_ASSEMBLY_ROWS", 5)
+    clear_geometry_cache()
+    pix = np.arange(12 * nside**2)
+    if npix_used is not None:
+        pix = np.random.default_rng(6).permutation(pix)[:npix_used]
+    geo = sig.SignalGeometry.build(nside, pix)
+    assert len(geo.angles) == 2 and geo.table_p is None
+    s = geo.covariance(*spectra)
+    h = signal_covariance_harmonic(nside, pix, *spectra)
+    assert _normalized_error(s, h) < 1e-8
+    clear_geometry_cache()
+
+
 def test_convention_matters(spectra):
     # the comparison can fail: with the IAU sign of U (U -> -U) the Q/U cross blocks flip sign
     pix = np.arange(12 * 4**2)

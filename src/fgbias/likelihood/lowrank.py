@@ -63,10 +63,16 @@ was dropped is a sum of many weak, nearly linear modes.  So:
    by the polynomial's own extrapolation.
 3. Criterion: after each new dense value the polynomial is refitted; the fit is accepted when
    the new node moved it by at most ``CHECK_FRACTION x 0.01 = 0.003`` in ln L anywhere on the
-   range (:func:`fit_residual`; at the node itself this is the previous polynomial's
-   prediction error, which alone was not enough: a one-point check passed while the fit was
-   off by 0.005 elsewhere).  If the nodes run out first, the dense forms are used instead
-   (the caller's fallback), so the result is either checked or exact.
+   range for tau, ``R_CHECK_FRACTION x 0.01 = 0.006`` for r (:func:`fit_residual`; at the node
+   itself this is the previous polynomial's prediction error, which alone was not enough: a
+   one-point check passed while the fit was off by 0.005 elsewhere).  The move estimates the
+   error of the fit *before* the node; the fit returned is the one *with* it.  Measured against
+   the dense path on the bench map and five of the study's maps (posterior means 0.009-0.41):
+   r errors 2.5e-5 to 3.6e-3 even when the move was allowed to reach 0.01, one node fewer on
+   four maps; for tau, whose nodes snap to the 35-value grid and so do not fall where the error
+   is largest, a move of 0.01 once left an error of 9e-3, so tau keeps the margin of 0.3.  If
+   the nodes run out first, the dense forms are used instead (the caller's fallback), so the
+   result is either checked or exact.
 
 The curve is then exact (to round-off) at ``theta_0`` and the nodes, and within the check
 elsewhere in the range; the tests and ``fgbias bench`` compare it with the dense path over the
@@ -181,21 +187,22 @@ def harmonic_basis(nside: int, pixels: np.ndarray, l_cut: int) -> HarmonicBasis:
         return got
     ell_all, m_all = hp.Alm.getlm(l_cut)
     zero = np.zeros(ell_all.size, dtype=np.complex128)
-    cols, ells, bmode, weight = [], [], [], []
-    for b in (False, True):
-        for idx in np.flatnonzero(ell_all >= 2):
-            for part in (1.0, 1j):
-                if m_all[idx] == 0 and part == 1j:
-                    continue  # a_l0 is real
-                alm = zero.copy()
-                alm[idx] = part
-                e, bb = (zero, alm) if b else (alm, zero)
-                q, u = hp.alm2map_spin([e, bb], int(nside), 2, int(l_cut))
-                cols.append(np.concatenate([q[pix], u[pix]]))
-                ells.append(ell_all[idx])
-                bmode.append(b)
-                weight.append(1.0 if m_all[idx] == 0 else 0.5)
-    y = np.ascontiguousarray(np.array(cols).T)
+    modes = [(b, idx, part) for b in (False, True) for idx in np.flatnonzero(ell_all >= 2)
+             for part in (1.0, 1j) if not (m_all[idx] == 0 and part == 1j)]  # a_l0 is real
+    # filled column by column: a list of columns stacked afterwards would hold Y three times
+    # over at its peak (1.9 GB at Nside 32)
+    y = np.empty((2 * pix.size, len(modes)))
+    ells, bmode, weight = [], [], []
+    for j, (b, idx, part) in enumerate(modes):
+        alm = zero.copy()
+        alm[idx] = part
+        e, bb = (zero, alm) if b else (alm, zero)
+        q, u = hp.alm2map_spin([e, bb], int(nside), 2, int(l_cut))
+        y[: pix.size, j] = q[pix]
+        y[pix.size:, j] = u[pix]
+        ells.append(ell_all[idx])
+        bmode.append(b)
+        weight.append(1.0 if m_all[idx] == 0 else 0.5)
     basis = HarmonicBasis(int(nside), int(l_cut), y, np.array(ells), np.array(bmode), np.array(weight))
     for arr in (basis.y, basis.ell, basis.b_mode, basis.weight):
         arr.setflags(write=False)
@@ -339,7 +346,8 @@ class LowRankRFactor:
     tau: float
     n: int
     chol: np.ndarray  # L, F = L L^T
-    proj: np.ndarray  # (k, n): Q^T U^T L^-1 applied as proj @ z after the triangular solve
+    u: np.ndarray  # (n, k): U = L^-1 Y C_t^{1/2}
+    q: np.ndarray  # (k, k): eigenvectors of U^T U (g = Q^T U^T z, cheaper than forming Q^T U^T)
     mu: np.ndarray  # eigenvalues of U^T U, increasing
     logdet_f: float
     l_cut: int
@@ -355,7 +363,7 @@ class LowRankRFactor:
     def squared_projections(self, data: np.ndarray) -> np.ndarray:
         """Columns ``[z^T z, g_1^2 .. g_k^2]`` for data columns (n, n_maps)."""
         z = sla.solve_triangular(self.chol, data, lower=True, check_finite=False)
-        g = self.proj @ z
+        g = self.q.T @ (self.u.T @ z)
         return np.vstack([np.sum(z * z, axis=0)[None, :], g * g])
 
     def lnl(self, r: np.ndarray, y2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -384,8 +392,9 @@ class _LowRankRExact:
     """ln L(r) of one map, O(k) per r (picklable; holds no n x n matrix)."""
 
     def __init__(self, fac: LowRankRFactor, y2: np.ndarray) -> None:
-        self.fac = LowRankRFactor(fac.tau, fac.n, np.empty((0, 0)), np.empty((0, 0)), fac.mu, fac.logdet_f,
-                                  fac.l_cut, fac.r0, fac.setup_s)
+        none = np.empty((0, 0))
+        self.fac = LowRankRFactor(fac.tau, fac.n, none, none, none, fac.mu, fac.logdet_f, fac.l_cut, fac.r0,
+                                  fac.setup_s)
         self.y2 = y2
 
     def __call__(self, r: np.ndarray) -> np.ndarray:
@@ -407,10 +416,9 @@ def low_rank_r_factor(
     chol = _cholesky(fixed, f"fixed part of the low-rank r likelihood, tau={tau:g}", not_pd)
     u = sla.solve_triangular(chol, basis.y, lower=True, check_finite=False)
     u *= np.sqrt(tensor_variances)[None, :]
-    mu, q = sla.eigh(u.T @ u, check_finite=False)
+    mu, q = sla.eigh(u.T @ u, driver="evd", check_finite=False)
     mu = np.maximum(mu, 0.0)  # round-off below 0 of a Gram matrix
-    proj = np.ascontiguousarray(q.T @ u.T)
-    return LowRankRFactor(float(tau), n, chol, proj, mu, _logdet(chol), basis.l_cut, float(r0),
+    return LowRankRFactor(float(tau), n, chol, u, q, mu, _logdet(chol), basis.l_cut, float(r0),
                           time.perf_counter() - t0)
 
 
@@ -435,6 +443,8 @@ NODE_FRACTIONS = (0.5, 0.0, 1.0, 0.25, 0.75, 0.125, 0.875, 0.375, 0.625)
 #: tolerance anywhere on CHECK_POINTS points of the range (at the node itself that is the
 #: previous polynomial's prediction error).
 CHECK_FRACTION = 0.3
+#: The same for the r residual, whose nodes fall where they are wanted (module docstring, item 3).
+R_CHECK_FRACTION = 0.6
 CHECK_POINTS = 201
 #: Half-width, in posterior sigma, of the range on which the residual is fitted and checked
 #: (a little beyond the 3-sigma range the acceptance bound is stated for).
@@ -475,6 +485,7 @@ def fit_residual(
     exact_minus_low_rank: Callable[[float], np.ndarray],
     tolerance: float = DLNL_TOLERANCE,
     snap: Callable[[float], float | None] | None = None,
+    check_fraction: float = CHECK_FRACTION,
 ) -> ResidualFit:
     """Fit the truncation residual on ``[lo, hi]`` from exact values until it predicts the next one.
 
@@ -489,9 +500,11 @@ def fit_residual(
         ``x -> array (n_maps, 2)``: dense minus low-rank ln L and quadratic form at ``x`` (one
         dense Cholesky per call).
     tolerance : float
-        Allowed |Delta ln L|; a check passes at ``CHECK_FRACTION * tolerance``.
+        Allowed |Delta ln L|; a check passes at ``check_fraction * tolerance``.
     snap : callable, optional
         Maps a wanted node onto an allowed one (the tau grid), or None if none is left.
+    check_fraction : float
+        :data:`CHECK_FRACTION` (tau) or :data:`R_CHECK_FRACTION` (r).
 
     Returns
     -------
@@ -527,14 +540,14 @@ def fit_residual(
                 # check alone passed while the fit was off by 0.005 elsewhere
                 err = float(np.max(np.abs(new[0](check_x) - fit[0](check_x))))
             fit = new
-        if err <= CHECK_FRACTION * tolerance:
+        if err <= check_fraction * tolerance:
             break
     if fit is None:  # pragma: no cover - at least two nodes exist on any grid we accept
         raise FgbiasError("too few points to fit the low-rank residual")
     # beyond the outermost nodes (and the anchor) the residual continues linearly
     ends = [*nodes, x0] if anchored else nodes
     fit = tuple(f.bounded(min(ends), max(ends)) for f in fit)
-    return ResidualFit(fit[0], fit[1], tuple(nodes), err, err <= CHECK_FRACTION * tolerance)
+    return ResidualFit(fit[0], fit[1], tuple(nodes), err, err <= check_fraction * tolerance)
 
 
 @dataclass(frozen=True)

@@ -57,10 +57,10 @@ DEFAULT_R_MAX = 0.5
 DEFAULT_R_POINTS = 1001
 #: Largest r the automatic extension goes to before giving up.
 R_EXTEND_LIMIT = 1000.0
-#: Up to this many unmasked values the dense checks of the low-rank r residual assemble
-#: ``S_scalar + N`` and ``S_tensor`` once and form ``S(r) + N`` by one axpy per node (three n x n
-#: matrices: 0.5 GB at Nside 16); above it (Nside 32: 7.8 GB) each node is assembled afresh.
-DENSE_NODE_CACHE_N = 8000
+#: Above this many unmasked values (Nside 32: 18,186) the low-rank r factor's Cholesky shares the
+#: n x n workspace with the dense nodes of its residual (2.6 GB less at Nside 32; the factor then
+#: serves one r_curves call).  Below it the factor is kept for later maps.
+SHARED_WORKSPACE_N = 8192
 #: Relative asymmetry of N tolerated (round-off of a covariance written by another code).
 _SYMMETRY_RTOL = 1e-10
 _LN2PI = math.log(2.0 * math.pi)
@@ -244,19 +244,18 @@ class PixelLikelihood:
         self._spectra = spectra or (lambda tau: scalar_tensor(tau))
         self._taus = np.asarray(tau_grid() if taus is None else taus, dtype=float)
         self.data = np.concatenate([m[0, keep], m[1, keep]])
-        # N of the unmasked pixels: its diagonal always, the dense matrix only when it has
-        # off-diagonal structure (a diagonal N at Nside 16 would be 165 MB of zeros)
+        # N of the unmasked pixels: its diagonal and its off-diagonal entries (the Q-U pairs of a
+        # pixel2x2 covariance, a patch's blocks), never a dense n x n matrix (2.6 GB at Nside 32)
         self.noise_is_diagonal = covariance.kind == "diagonal"
         if self.noise_is_diagonal:
-            self._noise_dense = None
-            self.noise_diag = _diagonal_noise(covariance, keep) + reg
+            self.noise_diag = _diagonal_noise(covariance, keep)
+            self._noise_off = None
         else:
-            self._noise_dense = _dense_noise(covariance, keep)
-            if reg > 0:
-                self._noise_dense[np.diag_indices(self.n)] += reg
-            self.noise_diag = np.diag(self._noise_dense).copy()
+            self.noise_diag, self._noise_off = _sparse_noise(covariance, keep)
+        self.noise_diag = self.noise_diag + reg
         self.geometry: SignalGeometry = signal_geometry(nside, keep, lmax)
         self._rfactors: dict[float, _RFactor] = {}
+        self._work: np.ndarray | None = None
         self.setup_s = time.perf_counter() - t0
 
     # --- helpers ---------------------------------------------------------------------------
@@ -283,16 +282,29 @@ class PixelLikelihood:
     @property
     def noise(self) -> np.ndarray:
         """``N`` of the unmasked pixels (n, n) in uK_CMB^2, regularization included."""
-        if self._noise_dense is None:
-            return np.diag(self.noise_diag)
-        return self._noise_dense
+        out = np.diag(self.noise_diag)
+        if self._noise_off is not None:
+            rows, cols, vals = self._noise_off
+            out[rows, cols] = vals
+        return out
 
     def _add_noise(self, s: np.ndarray) -> np.ndarray:
-        if self._noise_dense is None:
-            s[np.diag_indices(self.n)] += self.noise_diag
-        else:
-            s += self._noise_dense
+        s[np.diag_indices(self.n)] += self.noise_diag
+        if self._noise_off is not None:
+            rows, cols, vals = self._noise_off
+            s[rows, cols] += vals  # distinct (row, col) pairs: no entry is added twice
         return s
+
+    def _workspace(self) -> np.ndarray:
+        """This instance's n x n scratch matrix (allocated once: a fresh one is paged in again).
+
+        Whoever takes it may overwrite it, so a cached r factor whose Cholesky lives in it (above
+        :data:`SHARED_WORKSPACE_N`) is dropped first; a later call rebuilds it.
+        """
+        if self._work is None:
+            self._work = np.empty((self.n, self.n))
+        self._rfactors = {key: f for key, f in self._rfactors.items() if not np.may_share_memory(f.chol, self._work)}
+        return self._work
 
     def total_covariance(self, r: float = 0.0, tau: float = 0.1, out: np.ndarray | None = None) -> np.ndarray:
         """``S(r, tau) + N`` (n, n) in uK_CMB^2, written into ``out`` when given."""
@@ -465,26 +477,20 @@ class PixelLikelihood:
         # a sky whose ML is negative (tested against the dense one)
         lo = max(lo, 0.0)
 
-        parts = None
-        if self.n <= DENSE_NODE_CACHE_N:
-            # S(r) + N = (S_scalar + N) + r S_tensor: assembled once, one axpy per node (the
-            # assembly costs about half a Cholesky at Nside 16)
-            scalar, tensor = self._spectra(fac.tau)
-            base, tens = self.geometry.covariances([(scalar.ee, scalar.bb), (tensor.ee, tensor.bb)], self.pixwin)
-            parts = (self._add_noise(base), tens, np.empty_like(base))
+        # every node refills one n x n buffer (the workspace of this instance): assembling
+        # S(r) + N afresh costs 0.11 s at Nside 16, less than a Cholesky's third, and a buffer
+        # per node would page in 165 MB each (2.6 GB at Nside 32)
+        # (above SHARED_WORKSPACE_N the factor's L is this buffer: what follows needs only its
+        # eigenvalues and the projections already taken, and _workspace drops it from the cache)
+        buf = self._workspace()
 
         def diff(x: float) -> np.ndarray:
-            cov = None
-            if parts is not None:
-                cov = parts[2]
-                np.multiply(parts[1], x, out=cov)
-                cov += parts[0]
-            e_lnl, e_quad = self._dense_at(x, fac.tau, data, cov)
+            e_lnl, e_quad = self._dense_at(x, fac.tau, data, self.total_covariance(x, fac.tau, out=buf))
             a_lnl, a_quad = fac.lnl(np.array([x]), y2)
             progress(1)
             return np.stack([e_lnl - a_lnl[:, 0], e_quad - a_quad[:, 0]], axis=1)
 
-        return lowrank.fit_residual(fac.r0, lo, hi, diff)
+        return lowrank.fit_residual(fac.r0, lo, hi, diff, check_fraction=lowrank.R_CHECK_FRACTION)
 
     def _auto_r_grid(self, fac: _RFactor, y2: np.ndarray, points: int) -> np.ndarray:
         r_max, base = DEFAULT_R_MAX, points
@@ -581,13 +587,13 @@ class PixelLikelihood:
         ref = spectra[i0]
         basis = lowrank.harmonic_basis(self.nside, self.pixels, l_cut)
         high = (lowrank._truncate(ref[0], l_cut, True), lowrank._truncate(ref[1], l_cut, True))
-        fixed = self._add_noise(self.geometry.covariance(*high, self.pixwin))
+        fixed = self._add_noise(self.geometry.covariance(*high, self.pixwin, out=self._workspace()))
         w2 = self._window2()
         d = [basis.variances(ee, bb, w2) for ee, bb in spectra]
         lnl, quad = lowrank.low_rank_tau(fixed, basis, d, data, _not_pd, progress)
-        # fixed now holds its Cholesky factor, which nothing references any more: its memory is
-        # refilled by every dense node (a fresh n x n array costs more than its assembly where
-        # the machine backs new pages lazily: 0.4 s against 0.16 s at Nside 16 on the reference VM)
+        # fixed (the workspace) now holds its Cholesky factor, which nothing references any more:
+        # every dense node refills it (a fresh n x n array costs more than its assembly where the
+        # machine backs new pages lazily: 0.4 s against 0.16 s at Nside 16 on the reference VM)
         buf = fixed
         # the truncation residual, fitted and checked on dense values about the posterior
         lo, hi = math.inf, -math.inf
@@ -621,8 +627,12 @@ class PixelLikelihood:
         scalar, tensor = self._spectra(tau)
         r0 = lowrank.R_FIDUCIAL
         basis = lowrank.harmonic_basis(self.nside, self.pixels, l_cut)
+        # above SHARED_WORKSPACE_N the factor's Cholesky lives in the workspace, which the dense
+        # nodes then refill (the factor is dropped from the cache first): one n x n matrix fewer
+        out = self._workspace() if self.n > SHARED_WORKSPACE_N else None
         fixed = self.geometry.covariance(scalar.ee + r0 * lowrank._truncate(tensor.ee, l_cut, True),
-                                         scalar.bb + r0 * lowrank._truncate(tensor.bb, l_cut, True), self.pixwin)
+                                         scalar.bb + r0 * lowrank._truncate(tensor.bb, l_cut, True), self.pixwin,
+                                         out=out)
         ct = basis.variances(tensor.ee, tensor.bb, self._window2())
         return lowrank.low_rank_r_factor(self._add_noise(fixed), basis, ct, tau, r0, _not_pd, t0)
 
@@ -746,25 +756,51 @@ def _diagonal_noise(cov: CMBCovariance, keep: np.ndarray) -> np.ndarray:
     return np.concatenate([var[0, keep], var[1, keep]])
 
 
-def _dense_noise(cov: CMBCovariance, keep: np.ndarray) -> np.ndarray:
+def _sparse_noise(cov: CMBCovariance, keep: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """``N`` of ``[Q(keep), U(keep)]`` as its diagonal (n,) and off-diagonal entries ``(rows, cols,
+    values)`` (both triangles, distinct pairs), uK_CMB^2: the entries of :meth:`CMBCovariance.dense`
+    without the n x n matrix.  An asymmetric block (beyond round-off) is an error."""
     _diagonal_noise(cov, keep)
-    npix2 = 2 * cov.npix
+    k = keep.size
     if cov.kind == "pixel2x2":
-        _check_finite(np.asarray(cov.qu_covariance, dtype=float), "covariance qu_covariance")
-    if cov.kind == "patch":
-        for k, (index, mat) in enumerate(cov.blocks):
-            idx, mm = np.asarray(index), np.asarray(mat, dtype=float)
-            if idx.ndim != 1 or not np.issubdtype(idx.dtype, np.integer):
-                raise MapError(f"covariance block {k}: index must be a 1-D integer array, got shape {idx.shape}")
-            if mm.shape != (idx.size, idx.size):
-                raise MapError(f"covariance block {k} has shape {mm.shape}, expected ({idx.size}, {idx.size}) for its index")
-            if idx.size and (idx.min() < 0 or idx.max() >= npix2):
-                raise MapError(f"covariance block {k} indexes position {int(idx.max())} outside 0..{npix2 - 1}")
-            _check_finite(mm, f"covariance block {k}")
-    dense = cov.dense(keep)
-    asym = np.abs(dense - dense.T)
-    top = float(np.max(np.abs(dense))) if dense.size else 0.0
-    if asym.size and float(asym.max()) > _SYMMETRY_RTOL * max(top, 1e-300):
-        i, j = np.unravel_index(int(np.argmax(asym)), asym.shape)
-        raise MapError(f"the CMB covariance is not symmetric: N[{i},{j}] = {dense[i, j]:g} but N[{j},{i}] = {dense[j, i]:g}")
-    return np.ascontiguousarray(0.5 * (dense + dense.T))
+        c = np.asarray(cov.qu_covariance, dtype=float)
+        _check_finite(c, "covariance qu_covariance")
+        ar = np.arange(k)
+        diag = np.concatenate([cov.variance[0, keep], cov.variance[1, keep]]).astype(float)
+        return diag, (np.concatenate([ar, ar + k]), np.concatenate([ar + k, ar]), np.concatenate([c[keep], c[keep]]))
+    # patch: the blocks, at their positions among the kept values (CMBCovariance.dense's layout)
+    npix2 = 2 * cov.npix
+    pos = np.full(npix2, -1)
+    pos[np.concatenate([keep, keep + cov.npix])] = np.arange(2 * k)
+    rows, cols, vals = [], [], []
+    for b, (index, mat) in enumerate(cov.blocks):
+        idx, mm = np.asarray(index), np.asarray(mat, dtype=float)
+        if idx.ndim != 1 or not np.issubdtype(idx.dtype, np.integer):
+            raise MapError(f"covariance block {b}: index must be a 1-D integer array, got shape {idx.shape}")
+        if mm.shape != (idx.size, idx.size):
+            raise MapError(f"covariance block {b} has shape {mm.shape}, expected ({idx.size}, {idx.size}) for its index")
+        if idx.size and (idx.min() < 0 or idx.max() >= npix2):
+            raise MapError(f"covariance block {b} indexes position {int(idx.max())} outside 0..{npix2 - 1}")
+        _check_finite(mm, f"covariance block {b}")
+        asym = np.abs(mm - mm.T)
+        if asym.size and float(asym.max()) > _SYMMETRY_RTOL * max(float(np.max(np.abs(mm))), 1e-300):
+            i, j = np.unravel_index(int(np.argmax(asym)), asym.shape)
+            pi, pj = pos[idx[i]], pos[idx[j]]
+            raise MapError(f"the CMB covariance is not symmetric: N[{pi},{pj}] = {mm[i, j]:g} but N[{pj},{pi}] = {mm[j, i]:g}")
+        p = pos[idx]
+        inside = np.flatnonzero(p >= 0)
+        rr, cc = np.meshgrid(p[inside], p[inside], indexing="ij")
+        rows.append(rr.ravel())
+        cols.append(cc.ravel())
+        vals.append((0.5 * (mm + mm.T))[np.ix_(inside, inside)].ravel())
+    rows, cols, vals = (np.concatenate(x) if x else np.empty(0, dtype=t) for x, t in ((rows, int), (cols, int), (vals, float)))
+    # a later block overwrites an earlier one where they overlap, as in CMBCovariance.dense
+    flat = rows * (2 * k) + cols
+    _, last = np.unique(flat[::-1], return_index=True)
+    pick = flat.size - 1 - last
+    rows, cols, vals = rows[pick], cols[pick], vals[pick]
+    diag = np.zeros(2 * k)
+    on = rows == cols
+    diag[rows[on]] = vals[on]
+    off = ~on & (vals != 0)
+    return diag, (rows[off], cols[off], vals[off])

@@ -36,11 +36,12 @@ the meridian (``psi_i = psi_j = 0``) is used.  These formulas are checked agains
 harmonic route below to 1e-8 (tests/likelihood/test_signal.py), which is what fixes every
 sign: the whole derivation is independent of it.
 
-Everything that depends only on the geometry -- the angles, the distinct values of
-``cos beta`` (HEALPix rings make them few: about 1.2e5 at Nside 16 for all 4.7e6 pairs) and
-the tables of ``(2l+1)/(8 pi) d^l_{2,+-2}`` on them -- is computed once per (Nside, pixel set,
-lmax) and kept (:func:`signal_geometry`); ``S`` for any spectra is then two small matrix
-products, a gather and a few element-wise products.
+Everything that depends only on the geometry -- the angles (``cos 2 psi_ij``, ``sin 2 psi_ij``),
+the distinct values of ``cos beta`` (HEALPix rings make them few: about 1.2e5 at Nside 16 for all
+5.2e6 pairs, 1.75e6 at Nside 32 for 8.3e7) and the tables of ``(2l+1)/(8 pi) d^l_{2,+-2}`` on them
+(where they fit :data:`TABLE_BYTES`) -- is computed once per (Nside, pixel set, lmax) and kept
+(:func:`signal_geometry`); ``S`` for any spectra is then two small matrix products, a gather and
+a few element-wise products, row block by row block.
 
 Harmonic route (:func:`signal_covariance_harmonic`, the independent reference)
 -----------------------------------------------------------------------------
@@ -77,7 +78,17 @@ _COS_DECIMALS = 13
 #: sin^2(beta) below which a pair is treated as coincident or antipodal (HEALPix pixel centres
 #: are either exactly so, up to rounding ~1e-32, or at least a pixel apart, ~1e-3 at Nside 64).
 _DEGENERATE_SIN2 = 1e-20
-#: Geometries kept in memory (about 190 MB each for the 74% mask at Nside 16).
+#: Rows of the pair arrays computed at a time by :meth:`SignalGeometry.build`.
+_BUILD_ROWS = 256
+#: The four pair-angle arrays are kept when they take at most this (bytes); else two (see SignalGeometry).
+ANGLE_BYTES = 1e9
+#: The Wigner tables are kept when they take at most this (bytes); else recomputed per assembly.
+TABLE_BYTES = 512e6
+#: Distinct separations whose Wigner functions are computed at a time (bounds the recursion's arrays).
+_TABLE_CHUNK = 65536
+#: Rows of the k x k blocks assembled at a time (bounds the temporaries of :meth:`SignalGeometry._assemble`).
+_ASSEMBLY_ROWS = 32
+#: Geometries kept in memory (225 MB each for the 74% mask at Nside 16, 1.7 GB at Nside 32).
 _CACHE_SIZE = 2
 
 
@@ -112,6 +123,29 @@ def wigner_d2(x: np.ndarray, lmax: int) -> tuple[np.ndarray, np.ndarray]:
             d[ell + 1] = a * ((x - mm / (ell * (ell + 1.0))) * d[ell] - b * d[ell - 1])
         out.append(d)
     return out[0], out[1]
+
+
+def _wigner_tables(cos_beta: np.ndarray, lmax: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(2l+1)/(8 pi) d^l_{2,+-2}(beta)`` for ``l = 2..lmax`` (rows), at ``cos_beta`` (columns)."""
+    d22, d2m2 = wigner_d2(cos_beta, lmax)
+    weight = (2.0 * np.arange(2, lmax + 1, dtype=np.float64)[:, None] + 1.0) / (8.0 * np.pi)
+    return weight * d22[2:], weight * d2m2[2:]
+
+
+def _pair_angles(cos2: np.ndarray, sin2: np.ndarray, a: int, b: int, out: list[np.ndarray]) -> list[np.ndarray]:
+    """``cos 2(psi_i - psi_j)``, ``cos 2(psi_i + psi_j)``, ``sin 2(psi_j - psi_i)``, ``sin 2(psi_i +
+    psi_j)`` for rows ``i = a..b-1`` (and every ``j``), written into the four ``(b - a, k)`` arrays
+    ``out``, from ``cos2[i, j] = cos 2 psi_ij``, ``sin2[i, j] = sin 2 psi_ij``."""
+    cm, cp, sm, sp = out
+    ci, si = cos2[a:b], sin2[a:b]
+    # the angle at j towards i is a column block: copied once, so every product runs on rows
+    cj, sj = np.ascontiguousarray(cos2[:, a:b].T), np.ascontiguousarray(sin2[:, a:b].T)
+    cc, ss, cs, sc = ci * cj, si * sj, ci * sj, si * cj
+    np.add(cc, ss, out=cm)
+    np.subtract(cc, ss, out=cp)
+    np.subtract(cs, sc, out=sm)
+    np.add(cs, sc, out=sp)
+    return out
 
 
 def _check_pixels(nside: int, pixels) -> np.ndarray:
@@ -167,11 +201,18 @@ class SignalGeometry:
         Distinct values of ``cos beta`` over all pairs.
     index : ndarray of int32, shape (k, k)
         Position of each pair's ``cos beta`` in ``cos_unique``.
-    table_p, table_m : ndarray, shape (lmax - 1, n_u)
-        ``(2l+1)/(8 pi) d^l_{2,2}`` and ``(2l+1)/(8 pi) d^l_{2,-2}`` for ``l = 2..lmax``.
-    cos_minus, cos_plus, sin_minus, sin_plus : ndarray, shape (k, k)
+    angles : tuple of ndarray, shape (k, k) each
+        Where four k x k arrays take at most :data:`ANGLE_BYTES` (Nside 16: 165 MB):
         ``cos 2(psi_i - psi_j)``, ``cos 2(psi_i + psi_j)``, ``sin 2(psi_j - psi_i)``,
-        ``sin 2(psi_i + psi_j)`` of each pair (see the module docstring).
+        ``sin 2(psi_i + psi_j)`` of each pair (the module docstring).  Otherwise (Nside 32:
+        2.6 GB) only ``cos 2 psi_ij`` and ``sin 2 psi_ij``, ``psi_ij`` the angle at ``i`` of the
+        great circle towards ``j``, and the four are formed block by block when ``S`` is assembled
+        (0.05 s more per assembly at Nside 16, where it is not needed).
+    table_p, table_m : ndarray, shape (lmax - 1, n_u), or None
+        ``(2l+1)/(8 pi) d^l_{2,2}`` and ``(2l+1)/(8 pi) d^l_{2,-2}`` for ``l = 2..lmax``, kept
+        when they take at most :data:`TABLE_BYTES` (Nside 16: 121 MB); otherwise (Nside 32: 3.6 GB
+        for 1.75 million distinct separations) each assembly runs the Wigner recursion again,
+        in chunks, which costs less than the assembly itself.
     """
 
     nside: int
@@ -179,12 +220,9 @@ class SignalGeometry:
     pixels: np.ndarray
     cos_unique: np.ndarray
     index: np.ndarray
-    table_p: np.ndarray
-    table_m: np.ndarray
-    cos_minus: np.ndarray
-    cos_plus: np.ndarray
-    sin_minus: np.ndarray
-    sin_plus: np.ndarray
+    angles: tuple[np.ndarray, ...]
+    table_p: np.ndarray | None
+    table_m: np.ndarray | None
 
     @property
     def n(self) -> int:
@@ -193,12 +231,16 @@ class SignalGeometry:
 
     @property
     def nbytes(self) -> int:
-        return sum(getattr(self, a).nbytes for a in ("cos_unique", "index", "table_p", "table_m",
-                                                      "cos_minus", "cos_plus", "sin_minus", "sin_plus"))
+        arrays = (self.cos_unique, self.index, *self.angles, self.table_p, self.table_m)
+        return sum(a.nbytes for a in arrays if a is not None)
 
     @classmethod
     def build(cls, nside: int, pixels, lmax: int | None = None) -> SignalGeometry:
-        """Compute the geometry (angles, distinct separations, Wigner tables)."""
+        """Compute the geometry (angles, distinct separations, Wigner tables).
+
+        In blocks of rows (:data:`_BUILD_ROWS`): the temporaries are a few ``(rows, k)`` arrays,
+        not a dozen ``k x k`` ones (0.66 GB each at Nside 32), so the peak is the result itself.
+        """
         nside = int(nside)
         lmax_for_nside(nside)  # validates Nside
         lmax = _band_limit(nside, lmax)
@@ -207,36 +249,46 @@ class SignalGeometry:
         vec = np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], axis=1)
         e_theta = np.stack([np.cos(theta) * np.cos(phi), np.cos(theta) * np.sin(phi), -np.sin(theta)], axis=1)
         e_phi = np.stack([-np.sin(phi), np.cos(phi), np.zeros_like(phi)], axis=1)
+        k = pix.size
+        blocks = [(a, min(k, a + _BUILD_ROWS)) for a in range(0, k, _BUILD_ROWS)]
 
-        cosb = np.clip(vec @ vec.T, -1.0, 1.0)
-        # components, in pixel i's (e_theta, e_phi), of the tangent towards j (unnormalised:
-        # v_j minus its radial part, whose projections on e_theta, e_phi vanish)
-        a = e_theta @ vec.T
-        b = e_phi @ vec.T
-        rho = a * a + b * b  # = sin^2 beta
-        degenerate = rho < _DEGENERATE_SIN2
-        rho_safe = np.where(degenerate, 1.0, rho)
-        c2 = np.where(degenerate, 1.0, (a * a - b * b) / rho_safe)  # cos 2 psi_ij
-        s2 = np.where(degenerate, 0.0, 2.0 * a * b / rho_safe)  # sin 2 psi_ij
-        del a, b, rho, rho_safe, degenerate
-        c2t, s2t = c2.T, s2.T  # angle at j towards i
-        cos_minus = c2 * c2t + s2 * s2t
-        cos_plus = c2 * c2t - s2 * s2t
-        sin_minus = c2 * s2t - s2 * c2t
-        sin_plus = s2 * c2t + c2 * s2t
-        del c2, s2, c2t, s2t
+        def rounded_cos(a: int, b: int) -> np.ndarray:
+            return np.round(np.clip(vec[a:b] @ vec.T, -1.0, 1.0), _COS_DECIMALS)
 
-        key = np.round(cosb, _COS_DECIMALS)
-        cos_unique, inverse = np.unique(key.ravel(), return_inverse=True)
-        index = inverse.reshape(cosb.shape).astype(np.int32)
-        d22, d2m2 = wigner_d2(cos_unique, lmax)
-        ell = np.arange(2, lmax + 1, dtype=np.float64)[:, None]
-        weight = (2.0 * ell + 1.0) / (8.0 * np.pi)
-        table_p = np.ascontiguousarray(weight * d22[2:])
-        table_m = np.ascontiguousarray(weight * d2m2[2:])
-        for arr in (pix, cos_unique, index, table_p, table_m, cos_minus, cos_plus, sin_minus, sin_plus):
-            arr.setflags(write=False)
-        return cls(nside, lmax, pix, cos_unique, index, table_p, table_m, cos_minus, cos_plus, sin_minus, sin_plus)
+        cos2, sin2 = np.empty((k, k)), np.empty((k, k))
+        for a, b in blocks:
+            # the components, in pixel i's (e_theta, e_phi), of the tangent towards j
+            # (unnormalised: v_j minus its radial part, whose projections on e_theta, e_phi vanish)
+            ta = e_theta[a:b] @ vec.T
+            tb = e_phi[a:b] @ vec.T
+            rho = ta * ta + tb * tb  # = sin^2 beta
+            degenerate = rho < _DEGENERATE_SIN2
+            rho[degenerate] = 1.0
+            cos2[a:b] = np.where(degenerate, 1.0, (ta * ta - tb * tb) / rho)
+            sin2[a:b] = np.where(degenerate, 0.0, 2.0 * ta * tb / rho)
+
+        # the distinct values of cos beta, then each pair's position among them
+        cos_unique = np.unique(np.concatenate([np.unique(rounded_cos(a, b)) for a, b in blocks]))
+        index = np.empty((k, k), dtype=np.int32)
+        for a, b in blocks:
+            index[a:b] = np.searchsorted(cos_unique, rounded_cos(a, b))
+        table_p = table_m = None
+        if 2 * (lmax - 1) * cos_unique.size * 8 <= TABLE_BYTES:
+            table_p, table_m = _wigner_tables(cos_unique, lmax)
+        angles: tuple[np.ndarray, ...] = (cos2, sin2)
+        if 4 * cos2.nbytes <= ANGLE_BYTES:
+            four = tuple(np.empty((k, k)) for _ in range(4))
+            bufs = tuple(np.empty((_ASSEMBLY_ROWS, k)) for _ in range(4))
+            for a in range(0, k, _ASSEMBLY_ROWS):
+                b = min(k, a + _ASSEMBLY_ROWS)
+                for whole, part in zip(four, _pair_angles(cos2, sin2, a, b, [x[: b - a] for x in bufs])):
+                    whole[a:b] = part
+            angles = four
+            del cos2, sin2
+        for arr in (pix, cos_unique, index, *angles, table_p, table_m):
+            if arr is not None:
+                arr.setflags(write=False)
+        return cls(nside, lmax, pix, cos_unique, index, angles, table_p, table_m)
 
     def _coefficients(self, spectra: Iterable[tuple], pixwin: bool) -> tuple[np.ndarray, np.ndarray]:
         w2 = _window2(self.nside, self.lmax, pixwin)[2:]
@@ -248,26 +300,46 @@ class SignalGeometry:
             minus.append(ee - bb)
         if not plus:
             raise FgbiasError("no spectra given")
+        plus, minus = np.stack(plus, axis=1), np.stack(minus, axis=1)
         # (n_u, L) @ (L, K): the only spectrum-dependent sums, for all spectra at once
-        p_u = self.table_p.T @ np.stack(plus, axis=1)
-        m_u = self.table_m.T @ np.stack(minus, axis=1)
+        if self.table_p is not None:
+            return self.table_p.T @ plus, self.table_m.T @ minus
+        p_u = np.empty((self.cos_unique.size, plus.shape[1]))
+        m_u = np.empty_like(p_u)
+        for a in range(0, self.cos_unique.size, _TABLE_CHUNK):
+            b = min(self.cos_unique.size, a + _TABLE_CHUNK)
+            tp, tm = _wigner_tables(self.cos_unique[a:b], self.lmax)
+            p_u[a:b] = tp.T @ plus
+            m_u[a:b] = tm.T @ minus
         return p_u, m_u
 
     def _assemble(self, p_u: np.ndarray, m_u: np.ndarray, out: np.ndarray | None) -> np.ndarray:
         k = self.pixels.size
         if out is None:
             out = np.empty((2 * k, 2 * k))
-        p = p_u[self.index]
-        m = m_u[self.index]
-        qq, uu, qu = out[:k, :k], out[k:, k:], out[:k, k:]
-        cp_m = self.cos_plus * m
-        np.multiply(self.cos_minus, p, out=qq)
-        np.subtract(qq, cp_m, out=uu)
-        qq += cp_m
-        np.multiply(self.sin_plus, m, out=cp_m)
-        np.multiply(self.sin_minus, p, out=qu)
-        qu += cp_m
-        out[k:, :k] = qu.T
+        # in blocks of rows: the temporaries are (_ASSEMBLY_ROWS, k) arrays, which stay in cache,
+        # instead of k x k ones (0.66 GB each at Nside 32)
+        rows = max(1, min(k, _ASSEMBLY_ROWS))
+        p, m, tmp = (np.empty((rows, k)) for _ in range(3))
+        bufs = [np.empty((rows, k)) for _ in range(4)] if len(self.angles) == 2 else None
+        for a in range(0, k, rows):
+            b = min(k, a + rows)
+            pb, mb, tb = p[: b - a], m[: b - a], tmp[: b - a]
+            np.take(p_u, self.index[a:b], out=pb)
+            np.take(m_u, self.index[a:b], out=mb)
+            if bufs is None:
+                cos_minus, cos_plus, sin_minus, sin_plus = (x[a:b] for x in self.angles)
+            else:
+                cos_minus, cos_plus, sin_minus, sin_plus = _pair_angles(*self.angles, a, b, [x[: b - a] for x in bufs])
+            qq, uu, qu = out[a:b, :k], out[k + a:k + b, k:], out[a:b, k:]
+            np.multiply(cos_plus, mb, out=tb)
+            np.multiply(cos_minus, pb, out=qq)
+            np.subtract(qq, tb, out=uu)
+            qq += tb
+            np.multiply(sin_plus, mb, out=tb)
+            np.multiply(sin_minus, pb, out=qu)
+            qu += tb
+        out[k:, :k] = out[:k, k:].T
         return out
 
     def covariance(self, cl_ee, cl_bb, pixwin: bool = True, out: np.ndarray | None = None) -> np.ndarray:
