@@ -207,7 +207,7 @@ class SignalGeometry:
         ``sin 2(psi_i + psi_j)`` of each pair (the module docstring).  Otherwise (Nside 32:
         2.6 GB) only ``cos 2 psi_ij`` and ``sin 2 psi_ij``, ``psi_ij`` the angle at ``i`` of the
         great circle towards ``j``, and the four are formed block by block when ``S`` is assembled
-        (0.05 s more per assembly at Nside 16, where it is not needed).
+        (0.07 s more per assembly at Nside 16, where it is not needed).
     table_p, table_m : ndarray, shape (lmax - 1, n_u), or None
         ``(2l+1)/(8 pi) d^l_{2,2}`` and ``(2l+1)/(8 pi) d^l_{2,-2}`` for ``l = 2..lmax``, kept
         when they take at most :data:`TABLE_BYTES` (Nside 16: 121 MB); otherwise (Nside 32: 3.6 GB
