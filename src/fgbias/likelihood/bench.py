@@ -137,6 +137,9 @@ def _child(nside: int) -> None:  # pragma: no cover - run in a subprocess by run
     import resource
 
     from fgbias.likelihood.pixlike import PixelLikelihood
+    from fgbias.memory import keep_freed_memory
+
+    keep_freed_memory()  # as in the command line that runs the benchmark
 
     m, cov, mask = _problem(nside)
     res: dict = {"nside": nside}
@@ -158,7 +161,7 @@ def run_nside32(quick: bool = False) -> dict:
     """Nside 32 (Nside 16 with ``quick``) in a child process: times and peak resident memory."""
     nside = 16 if quick else 32
     load = os.getloadavg()[0]
-    code = f"from fgbias.memory import keep_freed_memory; keep_freed_memory(); from fgbias.likelihood.bench import _child; _child({nside})"
+    code = f"from fgbias.likelihood.bench import _child; _child({nside})"
     env = dict(os.environ, FGBIAS_PROGRESS="0")
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)

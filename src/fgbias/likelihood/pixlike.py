@@ -760,13 +760,12 @@ def _sparse_noise(cov: CMBCovariance, keep: np.ndarray) -> tuple[np.ndarray, tup
     """``N`` of ``[Q(keep), U(keep)]`` as its diagonal (n,) and off-diagonal entries ``(rows, cols,
     values)`` (both triangles, distinct pairs), uK_CMB^2: the entries of :meth:`CMBCovariance.dense`
     without the n x n matrix.  An asymmetric block (beyond round-off) is an error."""
-    _diagonal_noise(cov, keep)
+    diag = _diagonal_noise(cov, keep)  # validated: finite, non-negative
     k = keep.size
     if cov.kind == "pixel2x2":
         c = np.asarray(cov.qu_covariance, dtype=float)
         _check_finite(c, "covariance qu_covariance")
         ar = np.arange(k)
-        diag = np.concatenate([cov.variance[0, keep], cov.variance[1, keep]]).astype(float)
         return diag, (np.concatenate([ar, ar + k]), np.concatenate([ar + k, ar]), np.concatenate([c[keep], c[keep]]))
     # patch: the blocks, at their positions among the kept values (CMBCovariance.dense's layout)
     npix2 = 2 * cov.npix

@@ -278,11 +278,9 @@ class SignalGeometry:
         angles: tuple[np.ndarray, ...] = (cos2, sin2)
         if 4 * cos2.nbytes <= ANGLE_BYTES:
             four = tuple(np.empty((k, k)) for _ in range(4))
-            bufs = tuple(np.empty((_ASSEMBLY_ROWS, k)) for _ in range(4))
             for a in range(0, k, _ASSEMBLY_ROWS):
                 b = min(k, a + _ASSEMBLY_ROWS)
-                for whole, part in zip(four, _pair_angles(cos2, sin2, a, b, [x[: b - a] for x in bufs])):
-                    whole[a:b] = part
+                _pair_angles(cos2, sin2, a, b, [x[a:b] for x in four])
             angles = four
             del cos2, sin2
         for arr in (pix, cos_unique, index, *angles, table_p, table_m):
