@@ -49,7 +49,7 @@ def test_r_and_tau_outputs(tmp_path, capsys):
     code, io = _run(["likelihood", sep, "--param", "r", "--out", tmp_path / "r"], capsys)
     assert code == 0, io.err
     header, grid = _read_csv(tmp_path / "r" / "r_grid.csv")
-    assert header == ["r", "lnL", "posterior"]
+    assert header == ["r", "lnL", "posterior", "chi2_per_n"]
     summary = json.loads((tmp_path / "r" / "r_summary.json").read_text())
     assert (tmp_path / "r" / "r_likelihood.png").stat().st_size > 1000
     # the file agrees with the Python API on the same inputs
@@ -65,9 +65,41 @@ def test_r_and_tau_outputs(tmp_path, capsys):
     code, io = _run(["likelihood", sep, "--param", "tau", "--r", "0.1", "--out", tmp_path / "tau"], capsys)
     assert code == 0, io.err
     header, grid = _read_csv(tmp_path / "tau" / "tau_grid.csv")
-    assert header == ["tau", "lnL", "posterior"] and grid.shape[0] == 35
+    assert header == ["tau", "lnL", "posterior", "chi2_per_n"] and grid.shape[0] == 35
     s = json.loads((tmp_path / "tau" / "tau_summary.json").read_text())
     assert s["fixed"] == {"r": 0.1} and 0.03 < s["mean"] < 0.2
+
+
+def test_tau_curve_gives_the_diagnostic_its_exact_chi2(tmp_path, capsys):
+    """The study's calibration diagnostic reads chi2 at (r, tau) from the tau likelihood of the
+    same map where that curve is exact, instead of factorizing S + N again: the same number."""
+    from fgbias.study.diagnostics import exact_chi2_from_tau_curve
+
+    # Nside 8 with the study's noise: the low-rank tau form (at Nside 4 the forms are dense)
+    cmb = white_noise_ensemble(8, 0.1, 0.42, 1, seed=22)[0]
+    cov, mask = diagonal_cov(8, 0.42), p06like_mask(8)
+    sep = _sepdir(tmp_path / "sep", cmb=cmb, cov=cov, mask=mask)
+    code, io = _run(["likelihood", sep, "--param", "tau", "--r", "0.1", "--out", tmp_path / "tau"], capsys)
+    assert code == 0, io.err
+    s = json.loads((tmp_path / "tau" / "tau_summary.json").read_text())
+    header, grid = _read_csv(tmp_path / "tau" / "tau_grid.csv")
+    lik = PixelLikelihood(cmb, cov, mask)
+    exact = s["timing"]["exact_at"]
+    assert s["timing"]["method"] == "low-rank" and any(abs(t - 0.1) < 1e-9 for t in exact)
+    for tau in exact:
+        got = exact_chi2_from_tau_curve(tmp_path / "tau", s["noise"], 0.1, tau)
+        assert got == pytest.approx(float(lik.chi2(r=0.1, tau=tau)[0]), rel=1e-9, abs=0)
+    # the column is the curve's quadratic form: over the posterior's 3-sigma range (where the
+    # residual polynomial is checked) within 0.02 of m^T (S + N)^-1 m, i.e. of 2 x the ln L bound
+    inside = grid[:, 1] >= grid[:, 1].max() - 4.5
+    ref = np.array([float(lik.chi2(r=0.1, tau=t)[0]) for t in grid[inside, 0]])
+    assert inside.sum() >= 3 and np.max(np.abs(grid[inside, 3] - ref)) * lik.n < 0.02
+    # another r or hand-off, or a tau where the curve is the polynomial, is not taken
+    assert exact_chi2_from_tau_curve(tmp_path / "tau", s["noise"], 0.0, 0.1) is None
+    assert exact_chi2_from_tau_curve(tmp_path / "tau", "no-such-hand-off", 0.1, 0.1) is None
+    off = next(t for t in grid[:, 0] if not any(abs(t - e) < 1e-9 for e in exact))
+    assert exact_chi2_from_tau_curve(tmp_path / "tau", s["noise"], 0.1, float(off)) is None
+    assert exact_chi2_from_tau_curve(tmp_path / "missing", s["noise"], 0.1, 0.1) is None
 
 
 def test_two_dimensional_output(tmp_path, capsys):

@@ -55,6 +55,55 @@ def test_harmonic_basis_reproduces_the_signal_covariance(geometry):
     assert lowrank.harmonic_basis(NSIDE, pix, l_cut) is basis  # cached per geometry
 
 
+def test_split_basis_reproduces_the_covariance_of_its_e_and_b_multipoles(geometry):
+    """E modes up to l_cut, B modes up to l_cut_b: the low part is the Wigner-route S of the
+    spectra truncated at their own cuts, and equal cuts give the one-cut basis."""
+    _, pix, geo = geometry
+    basis = lowrank.harmonic_basis(NSIDE, pix, 12, 9)
+    assert basis.k == lowrank.mode_count(12, 9) == (13**2 - 4) + (10**2 - 4) == basis.y.shape[1]
+    assert basis.ell[~basis.b_mode].max() == 12 and basis.ell[basis.b_mode].max() == 9
+    s, t = scalar_tensor(0.12)
+    ee, bb = s.ee + 0.3 * t.ee, s.bb + 0.3 * t.bb
+    w2 = _window2(NSIDE, geo.lmax, True)
+    low = (basis.y * basis.variances(ee, bb, w2)) @ basis.y.T
+    ref = geo.covariance(lowrank._truncate(ee, 12, False), lowrank._truncate(bb, 9, False))
+    assert np.max(np.abs(low - ref)) < 1e-10 * np.max(np.abs(ref))
+    same = lowrank.harmonic_basis(NSIDE, pix, 11, 11)
+    one = lowrank.harmonic_basis(NSIDE, pix, 11)
+    assert same is one  # (l, l) is the one-cut basis, cached once
+    assert np.array_equal(lowrank.harmonic_basis(NSIDE, pix, 11, 10).y[:, ~lowrank.harmonic_basis(NSIDE, pix, 11, 10).b_mode],
+                          one.y[:, ~one.b_mode])
+
+
+def test_information_cuts_keep_what_the_parameter_moves():
+    lmax = 40
+    ell = np.arange(lmax + 1)
+    # E information only below 16, B only below 12: the fewest modes that drop none
+    dcl_e = np.where(ell <= 15, 1.0, 0.0)
+    dcl_b = np.where(ell <= 11, 1.0, 0.0)
+    cl = (np.ones(lmax + 1), np.ones(lmax + 1))
+    dropped = lowrank.dropped_information((dcl_e, dcl_b), cl, np.ones(lmax + 1), 1.0, lmax)
+    assert dropped[0][15] == 0 and dropped[0][14] > 0 and dropped[1][11] == 0 and dropped[1][10] > 0
+    # the isotropic Fisher sum, by hand: (2l+1)/2 (1 / 2)^2 per multipole
+    assert np.isclose(dropped[0][13], sum((2 * l + 1) / 8 for l in (14, 15)))
+    assert lowrank.information_l_cuts(dropped, lmax, 10_000) == (15, 11)
+    # a budget below the pair: the least information dropped within it, then the fewest modes
+    le, lb = lowrank.information_l_cuts(dropped, lmax, lowrank.mode_count(15, 10))
+    assert lowrank.mode_count(le, lb) <= lowrank.mode_count(15, 10)
+    assert dropped[0][le] + dropped[1][lb] <= (1 + lowrank.INFO_SLACK) * (dropped[0][15] + dropped[1][10])
+    assert lowrank.information_l_cuts(dropped, lmax, lowrank.mode_count(9, 9)) == (lmax, lmax)
+    # the shipped spectra: tau moves EE to l ~ 25 (the reionization bump's tail), BB only below
+    # l ~ 14, so the tau cut keeps more E than B multipoles and drops far less than one cut
+    tp, t0, tm = scalar_tensor(0.11)[0], scalar_tensor(0.1)[0], scalar_tensor(0.09)[0]
+    w2 = _window2(16, 64, True)
+    noise_l = 0.42**2 * 4 * np.pi / 3072
+    drop = lowrank.dropped_information(((tp.ee - tm.ee) / 0.02, (tp.bb - tm.bb) / 0.02), (t0.ee, t0.bb), w2, noise_l, 64)
+    le, lb = lowrank.information_l_cuts(drop, 64, 0.25 * 4546)
+    one = lowrank.default_l_cut(4546, 64)
+    assert le > one > lb and lowrank.mode_count(le, lb) < lowrank.mode_count(one)
+    assert drop[0][le] + drop[1][lb] < 0.25 * (drop[0][one] + drop[1][one])
+
+
 def test_woodbury_forms_equal_dense_cholesky_of_the_same_matrix(geometry):
     """No truncation involved: F + Y D Y^T by Woodbury vs Cholesky of the assembled matrix."""
     mask, pix, geo = geometry
@@ -131,6 +180,7 @@ def test_default_tau_likelihood_matches_dense_within_the_issue_bounds(geometry, 
         assert cd.timing["method"] == "dense"
         if sigma == SIGMAS[0]:  # the study's noise: the low-rank form passes its checks
             assert cf.timing["method"] == "low-rank"
+            assert cf.timing["modes"] == lowrank.mode_count(cf.timing["l_cut"], cf.timing["l_cut_b"])
         if cf.timing["method"] == "dense":  # a posterior too narrow for the grid to check on
             assert np.array_equal(cf.lnl, cd.lnl)
             continue
@@ -189,33 +239,41 @@ def test_residual_polynomial_and_its_checked_fit():
     assert fit.converged and len(fit.nodes) == 4 and fit.check_error < 1e-10
     xs = np.linspace(0, 0.3, 7)
     assert np.allclose(fit.lnl(xs)[0], [cubic(x)[0, 0] for x in xs]) and np.allclose(fit.quad(xs)[0], -2 * fit.lnl(xs)[0])
+    # a range that starts next to the anchor: the node at its lower end would duplicate the
+    # anchor (and ill-condition the fit), so it is skipped
+    calls.clear()
+    fit = lowrank.fit_residual(0.1, 0.101, 0.4, cubic)
+    assert fit.converged and all(abs(x - 0.1) > lowrank.MERGE_FRACTION * 0.299 for x in calls)
+    assert np.allclose(fit.lnl(np.linspace(0.101, 0.4, 9))[0], [cubic(x)[0, 0] for x in np.linspace(0.101, 0.4, 9)])
     # a residual no polynomial of the nodes predicts is reported as not converged
     fit = lowrank.fit_residual(0.1, 0.0, 0.3, lambda x: np.array([[np.sin(400 * x), 0.0]]))
     assert not fit.converged
 
 
 def test_the_check_covers_the_whole_range_and_the_continuation_is_linear():
-    # anchor x0 = 0.3 on [0, 1]; nodes come at 0.5, 0, 1, then 0.25, close to the anchor, where
+    # anchor x0 = 0.32 on [0, 1]; nodes come at 0.5, 0, 1, then 0.25, near the anchor (not within
+    # MERGE_FRACTION of it, which would skip it), where
     # the node polynomial is 10x smaller than its maximum on the range.  The polynomial through
     # the anchor and the first three nodes predicts this quintic residual at 0.25 within the
     # check, while the polynomial through all five points is off by 0.036 elsewhere: a one-point
     # check stopped there (the Nside-16 r likelihood was off by 0.005 that way)
     def quintic(x):
-        return (x - 0.3) * x * (x - 0.5) * (x - 0.9) * (x - 0.7)
+        return (x - 0.32) * x * (x - 0.5) * (x - 0.9) * (x - 0.7)
 
     def interpolant(nodes):
         return np.polyfit(nodes, [amp * quintic(x) for x in nodes], len(nodes) - 1)
 
     xs = np.linspace(0.0, 1.0, 201)
     amp = 1.0
-    four = interpolant([0.3, 0.5, 0.0, 1.0])
+    four = interpolant([0.32, 0.5, 0.0, 1.0])
     amp = 0.002 / abs(np.polyval(four, 0.25) - quintic(0.25))
-    one_point = abs(np.polyval(interpolant([0.3, 0.5, 0.0, 1.0]), 0.25) - amp * quintic(0.25))
-    wrong = np.max(np.abs(np.polyval(interpolant([0.3, 0.5, 0.0, 1.0, 0.25]), xs) - amp * quintic(xs)))
+    one_point = abs(np.polyval(interpolant([0.32, 0.5, 0.0, 1.0]), 0.25) - amp * quintic(0.25))
+    wrong = np.max(np.abs(np.polyval(interpolant([0.32, 0.5, 0.0, 1.0, 0.25]), xs) - amp * quintic(xs)))
     limit = lowrank.CHECK_FRACTION * lowrank.DLNL_TOLERANCE
+    assert abs(0.25 - 0.32) > lowrank.MERGE_FRACTION
     assert one_point < limit < wrong
 
-    fit = lowrank.fit_residual(0.3, 0.0, 1.0, lambda x: np.array([[amp * quintic(x), 0.0]]))
+    fit = lowrank.fit_residual(0.32, 0.0, 1.0, lambda x: np.array([[amp * quintic(x), 0.0]]))
     assert fit.converged and len(fit.nodes) > 4
     assert np.max(np.abs(fit.lnl(xs)[0] - amp * quintic(xs))) < 1e-9
     # beyond the outermost nodes the residual continues with the edge's value and slope

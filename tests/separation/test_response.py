@@ -135,3 +135,21 @@ def fitted_sky(res, obs: Observation) -> np.ndarray:
     out = np.empty((obs.maps.shape[0], 2 * obs.npix))
     out[:, res.geometry.elem_index.reshape(-1)] = s_rj.reshape(-1, s_rj.shape[-1]).T
     return out.reshape(obs.maps.shape) / cmb_to_rj(obs.freqs_ghz)[:, None, None]
+
+
+def test_mix_is_the_broadcast_sum_bitwise():
+    """The blocked mixing of columns and amplitudes equals ``sum_k col_k[..., None, :] a_k[..., None]``
+    (same products, same order) on the shapes the exact sampler gives it: separable index
+    columns, a constant CMB column, amplitudes broadcast over P or not."""
+    from fgbias.separation.response import _mix
+
+    rng = np.random.default_rng(5)
+    for u, g, p in ((1, 161, 2), (6, 21, 1), (3, 9, 2)):
+        cols = [rng.standard_normal((u, g, 1, 7)), rng.standard_normal((u, 1, g, 7)), rng.standard_normal((1, 1, 1, 7))]
+        amps = [np.broadcast_to(rng.standard_normal((u, g, g, 1)), (u, g, g, p)), rng.standard_normal((u, g, g, p)),
+                rng.standard_normal((u, g, g, p))]
+        ref = 0.0
+        for c, a in zip(cols, amps):
+            ref = ref + c[..., None, :] * a[..., None]
+        got = _mix(cols, amps)
+        assert got.shape == ref.shape == (u, g, g, p, 7) and np.array_equal(got, ref)

@@ -6,8 +6,9 @@ uK_CMB^2, with its block structure; see :mod:`fgbias.separation.handoff`) and ``
 (the folder appears complete or not at all):
 
 ``DIR/<param>_grid.csv``
-    the grid: value(s), ``lnL`` (natural log, constant included) and the normalized posterior
-    density (flat prior, r >= 0); ``<param>`` is ``r``, ``tau`` or ``r_tau``;
+    the grid: value(s), ``lnL`` (natural log, constant included), the normalized posterior
+    density (flat prior, r >= 0) and, for r and tau, ``chi2_per_n = m^T (S + N)^-1 m / n`` at
+    each point; ``<param>`` is ``r``, ``tau`` or ``r_tau``;
 ``DIR/<param>_summary.json``
     mean, sigma, 95% upper limit (r), maximum likelihood, intervals, the grid, timings and
     provenance;
@@ -132,16 +133,17 @@ def run_likelihood(
         curve = lik.r_curve(r_grid, tau=tau, points=points)
         summary = curve.summary()
         post = curve.posterior()
-        cols, header = [curve.values, curve.lnl, post], ["r", "lnL", "posterior"]
+        cols, header = [curve.values, curve.lnl, post, curve.quad / curve.n], ["r", "lnL", "posterior", "chi2_per_n"]
         comment = (f"r likelihood at fixed tau = {tau:g}; r dimensionless; lnL natural log (constant -n/2 ln 2pi "
-                   f"included, maps in uK_CMB); posterior density per unit r, flat prior r >= 0 (0 below)")
+                   f"included, maps in uK_CMB); posterior density per unit r, flat prior r >= 0 (0 below); "
+                   f"chi2_per_n = m^T (S + N)^-1 m / n")
     elif param == "tau":
         curve = lik.tau_curve(None, r=r)
         summary = curve.summary()
         post = curve.posterior()
-        cols, header = [curve.values, curve.lnl, post], ["tau", "lnL", "posterior"]
+        cols, header = [curve.values, curve.lnl, post, curve.quad / curve.n], ["tau", "lnL", "posterior", "chi2_per_n"]
         comment = (f"tau likelihood at fixed r = {r:g}, A_s exp(-2 tau) fixed; tau dimensionless; lnL natural log; "
-                   f"posterior density per unit tau (flat prior on the grid)")
+                   f"posterior density per unit tau (flat prior on the grid); chi2_per_n = m^T (S + N)^-1 m / n")
     else:
         surf = lik.r_tau_surface(r_grid=None if r_grid is None else r_grid[r_grid >= 0])
         summary = surf.summary()

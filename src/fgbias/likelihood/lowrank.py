@@ -41,16 +41,28 @@ dropped, so the low-rank ``ln L_lr`` is exact at ``theta_0`` only.  Its error
 spectrum carries r information at every multipole (``C_l^t w_l^2 / N_l`` is still ~0.03 at
 ``l = 4 Nside``) and ``C_l^EE`` still moves by a few % at ``l ~ 40-60`` across the tau grid (the
 isotropic estimate ``sigma_R^2 = 1/2 sum_{l > l_cut} f_sky (2l+1) sum_X [dC_l w_l^2 /
-(C_l w_l^2 + N_l)]^2``, :func:`truncation_sigma`, is 0.1-0.5 for |dr| = 0.1 or |dtau| = 0.02 at
-any affordable ``l_cut``).  But ``R`` is a smooth function of the parameter, because what
+(C_l w_l^2 + N_l)]^2`` (:func:`dropped_information`) is 0.1-0.5 for |dr| = 0.1 or |dtau| = 0.02
+at any affordable ``l_cut``).  But ``R`` is a smooth function of the parameter, because what
 was dropped is a sum of many weak, nearly linear modes.  So:
 
-1. ``l_cut`` is chosen by cost (:func:`default_l_cut`): the largest with ``k <= n / 4``
+1. For r, ``l_cut`` is chosen by cost (:func:`default_l_cut`): the largest with ``k <= n / 4``
    (``l_cut = 22``, k = 1050 at Nside 16 with the 74% mask; 11 at Nside 8); the reionization
-   bump (l < 10) and the strongly nonlinear low-l B modes are always inside.
+   bump (l < 10) and the strongly nonlinear low-l B modes are always inside.  r's information
+   per mode is alike in E and B (the tensor E and B spectra are of one size, and noise, not the
+   scalar E, dominates both above l ~ 20), so one cut serves both.
+   For tau the basis has one cut per spectrum (``harmonic_basis(.., l_cut, l_cut_b)``), chosen by
+   information (:func:`information_l_cuts`): within the same budget, the fewest modes that drop
+   at most ``1 + INFO_SLACK`` times the least isotropic tau information any split drops.  tau
+   moves ``C_l^EE`` by tens of per cent up to ``l ~ 25`` (at ``l = 23``: -4% to +14% for tau =
+   0.09-0.12: the tail of the reionization bump), ``C_l^BB`` only below ``l ~ 14`` (the tensor
+   bump); at Nside 16 the cuts are E 25, B 10-14 (789-893 modes, against 1050), and the tau
+   information left out is 6.5 times smaller than with one cut at 22.  On 8 study maps that
+   took one or two dense values fewer on 7 (4-5 instead of 5-6) and the largest error against
+   the dense curve stayed at 2.3e-3.
 2. ``R`` is fitted by a polynomial in ``theta - theta_0`` (zero at ``theta_0``, where it is
    exact) through dense values (one Cholesky of ``S + N`` each) at nested points of the fit
-   range (:data:`NODE_FRACTIONS`): the middle, the ends, then the quarter points.  The fit
+   range (:data:`NODE_FRACTIONS`): the middle, the ends, then the quarter points (a point within
+   1/16 of the range of one already taken, or of the anchor, is skipped: :data:`MERGE_FRACTION`).  The fit
    range (:func:`fit_range`) is the union of the posterior's +-3.5 sigma and the region where
    the low-rank ln L is within :data:`RANGE_DLNL` = 6 of its maximum, on the prior's range
    (r >= 0: the log singularity of ln det at r_min < 0 makes the residual non-polynomial near
@@ -105,8 +117,10 @@ __all__ = [
     "PolynomialResidual",
     "ResidualFit",
     "default_l_cut",
+    "dropped_information",
     "fit_residual",
     "harmonic_basis",
+    "information_l_cuts",
     "low_rank_r_factor",
     "low_rank_tau",
     "mode_count",
@@ -130,18 +144,21 @@ _R_CHUNK = 256
 _LN2PI = math.log(2.0 * math.pi)
 
 
-def mode_count(l_cut: int) -> int:
-    """Number of real E and B modes with ``2 <= l <= l_cut``: ``2 ((l_cut + 1)^2 - 4)``."""
-    return 2 * ((int(l_cut) + 1) ** 2 - 4)
+def mode_count(l_cut: int, l_cut_b: int | None = None) -> int:
+    """Number of real E modes with ``2 <= l <= l_cut`` and B modes with ``2 <= l <= l_cut_b``
+    (default ``l_cut``): ``(l_cut + 1)^2 - 4 + (l_cut_b + 1)^2 - 4``."""
+    l_cut_b = l_cut if l_cut_b is None else l_cut_b
+    return (int(l_cut) + 1) ** 2 - 4 + (int(l_cut_b) + 1) ** 2 - 4
 
 
 @dataclass(frozen=True, eq=False)
 class HarmonicBasis:
-    """Q/U maps of the unit E and B coefficients with ``l <= l_cut`` at a pixel set.
+    """Q/U maps of the unit E coefficients with ``l <= l_cut`` and B ones with ``l <= l_cut_b``.
 
     Attributes
     ----------
-    nside, l_cut : int
+    nside, l_cut, l_cut_b : int
+        HEALPix resolution; highest E and highest B multipole of the basis.
     y : ndarray, shape (n, k)
         Column ``j``: ``[Q(pixels), U(pixels)]`` of one unit real or imaginary coefficient.
     ell : ndarray of int, shape (k,)
@@ -153,6 +170,7 @@ class HarmonicBasis:
 
     nside: int
     l_cut: int
+    l_cut_b: int
     y: np.ndarray
     ell: np.ndarray
     b_mode: np.ndarray
@@ -171,8 +189,10 @@ class HarmonicBasis:
 _CACHE: OrderedDict[tuple, HarmonicBasis] = OrderedDict()
 
 
-def harmonic_basis(nside: int, pixels: np.ndarray, l_cut: int) -> HarmonicBasis:
-    """The (cached) :class:`HarmonicBasis` of ``(nside, pixels, l_cut)``.
+def harmonic_basis(nside: int, pixels: np.ndarray, l_cut: int, l_cut_b: int | None = None) -> HarmonicBasis:
+    """The (cached) :class:`HarmonicBasis` of ``(nside, pixels, l_cut, l_cut_b)``.
+
+    E modes up to ``l_cut``, B modes up to ``l_cut_b`` (default ``l_cut``).
 
     One ``healpy.alm2map_spin`` per coefficient (about 0.1 ms each at Nside 16), computed
     once per pixel geometry and shared by every map with the same mask.
@@ -180,14 +200,18 @@ def harmonic_basis(nside: int, pixels: np.ndarray, l_cut: int) -> HarmonicBasis:
     import healpy as hp
 
     pix = np.asarray(pixels, dtype=np.int64)
-    key = (int(nside), int(l_cut), pix.size, hashlib.sha1(pix.tobytes()).hexdigest())
+    l_cut = int(l_cut)
+    l_cut_b = l_cut if l_cut_b is None else int(l_cut_b)
+    key = (int(nside), l_cut, l_cut_b, pix.size, hashlib.sha1(pix.tobytes()).hexdigest())
     got = _CACHE.get(key)
     if got is not None:
         _CACHE.move_to_end(key)
         return got
-    ell_all, m_all = hp.Alm.getlm(l_cut)
+    top = max(l_cut, l_cut_b)
+    ell_all, m_all = hp.Alm.getlm(top)
     zero = np.zeros(ell_all.size, dtype=np.complex128)
-    modes = [(b, idx, part) for b in (False, True) for idx in np.flatnonzero(ell_all >= 2)
+    modes = [(b, idx, part) for b in (False, True)
+             for idx in np.flatnonzero((ell_all >= 2) & (ell_all <= (l_cut_b if b else l_cut)))
              for part in (1.0, 1j) if not (m_all[idx] == 0 and part == 1j)]  # a_l0 is real
     # filled column by column: a list of columns stacked afterwards would hold Y three times
     # over at its peak (1.9 GB at Nside 32)
@@ -197,13 +221,13 @@ def harmonic_basis(nside: int, pixels: np.ndarray, l_cut: int) -> HarmonicBasis:
         alm = zero.copy()
         alm[idx] = part
         e, bb = (zero, alm) if b else (alm, zero)
-        q, u = hp.alm2map_spin([e, bb], int(nside), 2, int(l_cut))
+        q, u = hp.alm2map_spin([e, bb], int(nside), 2, top)
         y[: pix.size, j] = q[pix]
         y[pix.size:, j] = u[pix]
         ells.append(ell_all[idx])
         bmode.append(b)
         weight.append(1.0 if m_all[idx] == 0 else 0.5)
-    basis = HarmonicBasis(int(nside), int(l_cut), y, np.array(ells), np.array(bmode), np.array(weight))
+    basis = HarmonicBasis(int(nside), l_cut, l_cut_b, y, np.array(ells), np.array(bmode), np.array(weight))
     for arr in (basis.y, basis.ell, basis.b_mode, basis.weight):
         arr.setflags(write=False)
     _CACHE[key] = basis
@@ -230,6 +254,61 @@ def default_l_cut(n: int, lmax: int, budget: float = RANK_BUDGET) -> int:
     while l_cut + 1 < lmax and mode_count(l_cut + 1) <= budget * n:
         l_cut += 1
     return min(l_cut, lmax)
+
+
+#: A split of the tau likelihood is accepted if it drops at most (1 + INFO_SLACK) times the tau
+#: information that the best split within the budget drops (:func:`information_l_cuts`).
+INFO_SLACK = 0.05
+
+
+def dropped_information(dcl: tuple[np.ndarray, np.ndarray], cl: tuple[np.ndarray, np.ndarray],
+                        window2: np.ndarray, noise_l: float, lmax: int) -> tuple[np.ndarray, np.ndarray]:
+    """Isotropic Fisher information of a parameter above each multipole, for E and for B.
+
+    ``I_l^X = (2l+1)/2 [dC_l^X w_l^2 / (C_l^X w_l^2 + N_l)]^2`` (full sky; ``f_sky`` scales every
+    split alike), summed over ``l' > l``: element ``l`` of each returned array (length lmax + 1)
+    is what a cut at ``l`` leaves out of the low-rank part.
+
+    Parameters
+    ----------
+    dcl : (ndarray, ndarray)
+        ``dC_l^EE``, ``dC_l^BB`` per unit parameter (uK_CMB^2), ``l = 0..>= lmax``.
+    cl : (ndarray, ndarray)
+        ``C_l^EE``, ``C_l^BB`` at the fiducial point (uK_CMB^2).
+    window2 : ndarray
+        Squared pixel window on ``l = 0..>= lmax``.
+    noise_l : float
+        White-noise power ``N_l`` (uK_CMB^2): mean pixel variance times the pixel solid angle.
+    """
+    ell = np.arange(lmax + 1)
+    out = []
+    for d, c in zip(dcl, cl):
+        d, c, w = (np.asarray(x, dtype=float)[: lmax + 1] for x in (d, c, window2))
+        den = c * w + noise_l
+        # no power and no noise (l < 2, or a noiseless test map's zero multipoles): nothing to learn
+        ratio = np.divide(d * w, den, out=np.zeros_like(den), where=den > 0)
+        per_l = 0.5 * (2 * ell + 1) * ratio**2
+        per_l[:2] = 0.0
+        above = np.concatenate([np.cumsum(per_l[::-1])[::-1][1:], [0.0]])  # sum over l' > l
+        out.append(above)
+    return out[0], out[1]
+
+
+def information_l_cuts(dropped: tuple[np.ndarray, np.ndarray], lmax: int, max_modes: float,
+                       slack: float = INFO_SLACK) -> tuple[int, int]:
+    """``(l_cut, l_cut_b)``: the fewest modes that drop at most ``(1 + slack)`` times the least
+    information any split with ``mode_count <= max_modes`` drops (``dropped`` from
+    :func:`dropped_information`).  Both cuts are at least :data:`MIN_L_CUT`.
+
+    Returns ``(lmax, lmax)`` when even ``(MIN_L_CUT, MIN_L_CUT)`` exceeds the budget.
+    """
+    cuts = [(le, lb) for le in range(MIN_L_CUT, lmax) for lb in range(MIN_L_CUT, lmax)
+            if mode_count(le, lb) <= max_modes]
+    if not cuts:
+        return int(lmax), int(lmax)
+    drop = np.array([dropped[0][le] + dropped[1][lb] for le, lb in cuts])
+    ok = [c for c, d in zip(cuts, drop) if d <= (1.0 + slack) * drop.min() + 1e-300]
+    return min(ok, key=lambda c: (mode_count(*c), c))
 
 
 def _truncate(cl: np.ndarray, l_cut: int, high: bool) -> np.ndarray:
@@ -446,6 +525,11 @@ CHECK_FRACTION = 0.3
 #: The same for the r residual, whose nodes fall where they are wanted (module docstring, item 3).
 R_CHECK_FRACTION = 0.6
 CHECK_POINTS = 201
+#: A wanted node closer than this fraction of the range to a node already taken (or to the
+#: anchor) is skipped: it adds no information but makes the fit ill-conditioned.  (On a study
+#: map whose range started at r = 0.0027, next to the anchor at 0, the r residual took 8 dense
+#: values, 4 without that node; errors 3e-4 and 3e-3.)  Half the finest spacing of NODE_FRACTIONS.
+MERGE_FRACTION = 1.0 / 16.0
 #: Half-width, in posterior sigma, of the range on which the residual is fitted and checked
 #: (a little beyond the 3-sigma range the acceptance bound is stated for).
 RANGE_SIGMA = 3.5
@@ -476,6 +560,11 @@ class ResidualFit:
     nodes: tuple[float, ...]
     check_error: float  # |predicted - exact| ln L at the last check (max over maps)
     converged: bool
+
+    def exact_points(self, x0: float) -> tuple[float, ...]:
+        """Where the corrected curve is exact: the nodes, and the fiducial ``x0`` if the fit is
+        anchored there (a free fit, used when ``x0`` is far outside the range, is not zero at it)."""
+        return ((float(x0),) if self.lnl.first_power == 1 else ()) + tuple(float(x) for x in self.nodes)
 
 
 def fit_residual(
@@ -525,7 +614,8 @@ def fit_residual(
             x = snap(x)
             if x is None:
                 continue
-        if any(abs(x - y) < 1e-12 for y in nodes) or (anchored and abs(x - x0) < 1e-12):
+        close = MERGE_FRACTION * span
+        if any(abs(x - y) < close for y in nodes) or (anchored and abs(x - x0) < close):
             continue
         val = np.asarray(exact_minus_low_rank(x), dtype=float)  # (n_maps, 2)
         nodes.append(x)

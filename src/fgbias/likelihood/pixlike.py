@@ -429,7 +429,7 @@ class PixelLikelihood:
         info = {"method": fac.method}
         if residual is not None:
             info.update(l_cut=int(fac.l_cut), modes=lowrank.mode_count(fac.l_cut), fiducial=float(fac.r0),
-                        exact_at=[float(fac.r0), *residual.nodes], check_dlnl=float(residual.check_error))
+                        exact_at=[*residual.exact_points(fac.r0)], check_dlnl=float(residual.check_error))
         timing = {**info, "setup_s": float(fac.setup_s), "setup_reused": reused,
                   "eval_s": float(t_eval), "per_point_s": float(per_point),
                   "total_s": float(time.perf_counter() - t0)}
@@ -577,16 +577,37 @@ class PixelLikelihood:
     def _l_cut(self) -> int:
         return lowrank.default_l_cut(self.n, self.geometry.lmax) if self.l_cut is None else int(self.l_cut)
 
+    def _tau_l_cuts(self, taus: np.ndarray, spectra, i0: int) -> tuple[int, int]:
+        """E and B cuts of the tau likelihood: by tau information (:func:`lowrank.information_l_cuts`).
+
+        tau moves ``C_l^EE`` up to ``l ~ 25`` (the tail of the reionization bump, by tens of per
+        cent at ``l = 23``) but ``C_l^BB`` only below ``l ~ 12`` (the tensor bump), so one cut for
+        both would spend half its modes where tau has no information and leave out the EE tail.
+        The derivative is the central difference over +-2 grid steps about ``tau_0``, the noise
+        the mean pixel variance.  An explicit ``l_cut`` of the instance is used for both.
+        """
+        if self.l_cut is not None:
+            return int(self.l_cut), int(self.l_cut)
+        lmax = self.geometry.lmax
+        lo, hi = max(0, i0 - 2), min(len(taus) - 1, i0 + 2)
+        if hi == lo:
+            return lmax, lmax
+        step = float(taus[hi] - taus[lo])
+        dcl = tuple((np.asarray(spectra[hi][x]) - np.asarray(spectra[lo][x])) / step for x in (0, 1))
+        noise_l = float(np.mean(self.noise_diag)) * 4.0 * math.pi / (12 * self.nside**2)
+        dropped = lowrank.dropped_information(dcl, spectra[i0], self._window2(), noise_l, lmax)
+        return lowrank.information_l_cuts(dropped, lmax, lowrank.RANK_BUDGET * self.n)
+
     def _low_rank_tau(self, data, taus, spectra, r, progress):
         """The tau likelihood by Woodbury about ``tau_0`` plus the checked residual polynomial
         (:mod:`~fgbias.likelihood.lowrank`); dense for a short grid or when a check fails."""
         i0 = int(np.argmin(np.abs(taus - lowrank.TAU_FIDUCIAL)))
-        l_cut = self._l_cut()
-        if taus.size <= 8 or l_cut >= self.geometry.lmax:
+        l_cut, l_cut_b = self._tau_l_cuts(taus, spectra, i0)
+        if taus.size <= 8 or max(l_cut, l_cut_b) >= self.geometry.lmax:
             return (*self._dense_tau(data, taus, spectra, r, progress), {"method": "dense"})
         ref = spectra[i0]
-        basis = lowrank.harmonic_basis(self.nside, self.pixels, l_cut)
-        high = (lowrank._truncate(ref[0], l_cut, True), lowrank._truncate(ref[1], l_cut, True))
+        basis = lowrank.harmonic_basis(self.nside, self.pixels, l_cut, l_cut_b)
+        high = (lowrank._truncate(ref[0], l_cut, True), lowrank._truncate(ref[1], l_cut_b, True))
         fixed = self._add_noise(self.geometry.covariance(*high, self.pixwin, out=self._workspace()))
         w2 = self._window2()
         d = [basis.variances(ee, bb, w2) for ee, bb in spectra]
@@ -614,8 +635,9 @@ class PixelLikelihood:
         fit = lowrank.fit_residual(float(taus[i0]), lo, hi, diff, snap=snap)
         if not fit.converged:  # the residual is not smooth enough: exact dense forms
             return (*self._dense_tau(data, taus, spectra, r, progress), {"method": "dense"})
-        info = {"method": "low-rank", "l_cut": int(l_cut), "modes": int(basis.k), "fiducial": float(taus[i0]),
-                "exact_at": [float(taus[i0]), *fit.nodes], "check_dlnl": float(fit.check_error)}
+        info = {"method": "low-rank", "l_cut": int(l_cut), "l_cut_b": int(l_cut_b), "modes": int(basis.k),
+                "fiducial": float(taus[i0]),
+                "exact_at": [*fit.exact_points(float(taus[i0]))], "check_dlnl": float(fit.check_error)}
         return lnl + fit.lnl(taus), quad + fit.quad(taus), info
 
     def _low_rank_rfactor(self, tau: float):

@@ -55,21 +55,65 @@ def residual_bins(z: np.ndarray, snr: np.ndarray, edges=SNR_EDGES) -> list[dict]
     return out
 
 
-def diagnose(simdir: Path, sepdir: Path, noise: str, r: float, tau: float = 0.1) -> dict:
-    """chi2/n under ``S(r, tau) + N`` and the binned standardized residuals (see the module docstring)."""
-    from fgbias.io import read_map
+def exact_chi2_from_tau_curve(likedir: Path, noise: str, r: float, tau: float) -> float | None:
+    """``chi2_per_n`` at ``(r, tau)`` from a tau likelihood folder, where that curve is exact there.
+
+    The tau likelihood of the same map and hand-off at fixed ``r`` has already factorized
+    ``S(r, tau_0) + N`` (its low-rank form is exact at ``tau_0`` and at its dense nodes; the
+    dense form everywhere), so the diagnostic need not factorize it again.  Returns None when
+    the folder is for another hand-off or r, or the curve is not exact at ``tau``.
+    """
+    import csv
+    import json
+
+    likedir = Path(likedir)
+    try:
+        s = json.loads((likedir / "tau_summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+    timing = s.get("timing", {})
+    exact_at = [float(t) for t in timing.get("exact_at", [])]
+    if (s.get("noise") != noise or s.get("fixed", {}).get("r") is None or abs(float(s["fixed"]["r"]) - r) > 1e-12
+            or not (timing.get("method") == "dense" or any(abs(t - tau) < 1e-9 for t in exact_at))):
+        return None
+    with open(likedir / "tau_grid.csv", newline="") as fh:
+        rows = list(csv.reader(line for line in fh if not line.startswith("#")))
+    head = rows[0]
+    if "chi2_per_n" not in head:
+        return None
+    it, ic = head.index("tau"), head.index("chi2_per_n")
+    for row in rows[1:]:
+        if abs(float(row[it]) - tau) < 1e-9:
+            return float(row[ic])
+    return None
+
+
+def diagnose(simdir: Path, sepdir: Path, noise: str, r: float, tau: float = 0.1,
+             tau_likedir: Path | None = None) -> dict:
+    """chi2/n under ``S(r, tau) + N`` and the binned standardized residuals (see the module docstring).
+
+    ``tau_likedir``: a tau likelihood folder of the same separation (:func:`exact_chi2_from_tau_curve`),
+    whose exact value at ``(r, tau)`` is used instead of a Cholesky of ``S + N`` of its own
+    (one n x n factorization per cell fewer in the study; equal to round-off).
+    """
+    from fgbias.io import nside_of_length, read_map
     from fgbias.likelihood.cli import _read_inputs
-    from fgbias.likelihood.pixlike import PixelLikelihood
+    from fgbias.likelihood.pixlike import PixelLikelihood, _mask_pixels
     from fgbias.units import MAP_UNIT
 
     cmb, cov, mask, _ = _read_inputs(Path(sepdir), None, noise)
     truth = read_map(Path(simdir) / "truth" / "cmb.fits", to_unit=MAP_UNIT).maps
-    lik = PixelLikelihood(cmb, cov, mask)
-    chi2 = float(np.ravel(lik.chi2(r=r, tau=tau))[0])
-    keep = lik.pixels
+    chi2 = None if tau_likedir is None else exact_chi2_from_tau_curve(Path(tau_likedir), noise, r, tau)
+    if chi2 is None:
+        lik = PixelLikelihood(cmb, cov, mask)
+        chi2 = float(np.ravel(lik.chi2(r=r, tau=tau))[0])
+        keep = lik.pixels
+    else:
+        keep = _mask_pixels(mask, cmb.shape[-1], nside_of_length(cmb.shape[-1], "CMB map"))
+    n = 2 * keep.size
     z = ((cmb - truth) / np.sqrt(cov.variance))[:, keep].ravel()
     snr = foreground_snr(Path(simdir))[:, keep].ravel()
-    return {"noise": noise, "r_input": float(r), "tau": float(tau), "n": int(lik.n), "chi2_per_n": chi2,
-            "chi2_per_n_expected_sd": float(np.sqrt(2.0 / lik.n)), "z_mean": float(z.mean()),
+    return {"noise": noise, "r_input": float(r), "tau": float(tau), "n": int(n), "chi2_per_n": chi2,
+            "chi2_per_n_expected_sd": float(np.sqrt(2.0 / n)), "z_mean": float(z.mean()),
             "z2_mean": float(np.mean(z**2)), "residual_ms_uK2": float(np.mean(((cmb - truth)[:, keep]) ** 2)),
             "noise_mean_var_uK2": float(cov.variance[:, keep].mean()), "z2_bins": residual_bins(z, snr)}

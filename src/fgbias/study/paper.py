@@ -144,20 +144,23 @@ def build_tasks(cfg: StudyConfig) -> tuple[list[Task], list[CellTasks]]:
                             "samples": cfg.samples, "seed": cfg.seed + 1000 * k, "options": cfg.separation_options},
                     deps=(sim.key,), code_deps=stages.SEP_CODE,
                 )
+                lt = (Task(name=f"likelihood_tau/case={case.id}/r={r:g}/real={k}",
+                           func="fgbias.study.stages:likelihood_task",
+                           params={"param": "tau", "r": r, "noise": cfg.noise[0]}, deps=(sep.key,),
+                           code_deps=stages.LIKE_CODE) if cfg.tau_likelihood else None)
                 like_r, diag = {}, {}
                 for noise in cfg.noise:
                     like_r[noise] = Task(
                         name=f"likelihood_r/case={case.id}/r={r:g}/real={k}/noise={noise}",
                         func="fgbias.study.stages:likelihood_task", params={"param": "r", "tau": cfg.tau, "noise": noise},
                         deps=(sep.key,), code_deps=stages.LIKE_CODE)
+                    # the tau likelihood of this hand-off at the input r has factorized S(r, tau) + N
+                    # already: the diagnostic takes its exact chi2 (diagnostics.exact_chi2_from_tau_curve)
+                    reuse = (lt.key,) if lt is not None and noise == cfg.noise[0] else ()
                     diag[noise] = Task(
                         name=f"diagnose/case={case.id}/r={r:g}/real={k}/noise={noise}",
                         func="fgbias.study.stages:diagnose_task", params={"noise": noise, "r": r, "tau": cfg.tau},
-                        deps=(sim.key, sep.key), code_deps=stages.DIAG_CODE)
-                lt = (Task(name=f"likelihood_tau/case={case.id}/r={r:g}/real={k}",
-                           func="fgbias.study.stages:likelihood_task",
-                           params={"param": "tau", "r": r, "noise": cfg.noise[0]}, deps=(sep.key,),
-                           code_deps=stages.LIKE_CODE) if cfg.tau_likelihood else None)
+                        deps=(sim.key, sep.key, *reuse), code_deps=stages.DIAG_CODE)
                 for t in (sim, sep, *like_r.values(), lt, *diag.values()):
                     if t is not None:
                         tasks.setdefault(t.key, t)

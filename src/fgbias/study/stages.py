@@ -83,9 +83,13 @@ def diagnose_task(params: dict, inputs: dict[str, Path], workdir: Path) -> dict:
     """How well a hand-off's covariance describes the map's actual error (needs the truth).
 
     Params ``noise`` (the hand-off), ``r`` (the input r) and ``tau``; inputs the simulation
-    and the separation folders, in that order.  See :func:`fgbias.study.diagnostics.diagnose`.
+    and the separation folders, in that order, and optionally the tau likelihood of the same
+    separation and hand-off at fixed r (its exact chi2 at ``tau`` is used instead of a
+    factorization of its own).  See :func:`fgbias.study.diagnostics.diagnose`.
     """
     from fgbias.study.diagnostics import diagnose
 
-    sim, sep = (Path(p) for p in inputs.values())
-    return diagnose(sim / "sim", sep / "separation", params["noise"], r=params["r"], tau=params.get("tau", 0.1))
+    sim, sep, *rest = (Path(p) for p in inputs.values())
+    tau_dir = rest[0] / "likelihood" if rest else None
+    return diagnose(sim / "sim", sep / "separation", params["noise"], r=params["r"], tau=params.get("tau", 0.1),
+                    tau_likedir=tau_dir)
