@@ -29,6 +29,14 @@ threshold above which freed memory at the top of the heap is returned (``M_TRIM_
 numerical code.  The cost is a resident size that stays at the process's peak (0.94 GB against
 0.93 GB for the runs above); the peak itself is what the code allocates.
 
+Transparent huge pages are left as numpy sets them (it asks the kernel for huge pages on large
+arrays).  Measured on the reference VM: the first touch of a fresh 165 MB array takes 0.85-1.15 s
+with them and 0.06 s without, but Cholesky factorizations, triangular solves and the signal
+assembly run 5-15% slower without them (medians of 5 at Nside 16, two processes each: 0.32-0.33
+against 0.30-0.32 s, 0.23-0.24 against 0.21-0.23 s, 0.13 against 0.11 s), and ``fgbias paper`` took 274 s with them off against 265 s with them on (one run each,
+the same session): a study worker pages its memory in once and then reuses it.  numpy's own
+``NUMPY_MADVISE_HUGEPAGE=0`` turns them off where the first touch dominates.
+
 It is applied by the command line (:func:`fgbias.cli.main`) and by every study task (each
 executor's worker), not on import: a library should not change its host's allocator.  API users
 call it themselves.  ``FGBIAS_KEEP_MEMORY=0`` leaves glibc's defaults (the setting is inherited

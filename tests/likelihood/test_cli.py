@@ -100,6 +100,8 @@ def test_tau_curve_gives_the_diagnostic_its_exact_chi2(tmp_path, capsys):
     off = next(t for t in grid[:, 0] if not any(abs(t - e) < 1e-9 for e in exact))
     assert exact_chi2_from_tau_curve(tmp_path / "tau", s["noise"], 0.1, float(off)) is None
     assert exact_chi2_from_tau_curve(tmp_path / "missing", s["noise"], 0.1, 0.1) is None
+    assert exact_chi2_from_tau_curve(tmp_path / "tau", s["noise"], 0.1, 0.1, sepdir=sep) is not None
+    assert exact_chi2_from_tau_curve(tmp_path / "tau", s["noise"], 0.1, 0.1, sepdir=tmp_path / "other") is None
 
 
 def test_two_dimensional_output(tmp_path, capsys):

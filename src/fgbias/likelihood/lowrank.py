@@ -56,9 +56,9 @@ was dropped is a sum of many weak, nearly linear modes.  So:
    moves ``C_l^EE`` by tens of per cent up to ``l ~ 25`` (at ``l = 23``: -4% to +14% for tau =
    0.09-0.12: the tail of the reionization bump), ``C_l^BB`` only below ``l ~ 14`` (the tensor
    bump); at Nside 16 the cuts are E 25, B 10-14 (789-893 modes, against 1050), and the tau
-   information left out is 6.5 times smaller than with one cut at 22.  On 8 study maps that
-   took one or two dense values fewer on 7 (4-5 instead of 5-6) and the largest error against
-   the dense curve stayed at 2.3e-3.
+   information left out is 6.5 times smaller than with one cut at 22.  In the one-realization
+   study 29 of the 32 tau cells took one or two dense values fewer (165 instead of 199); on 8
+   of those maps the largest error against the dense curve was 2.3e-3.
 2. ``R`` is fitted by a polynomial in ``theta - theta_0`` (zero at ``theta_0``, where it is
    exact) through dense values (one Cholesky of ``S + N`` each) at nested points of the fit
    range (:data:`NODE_FRACTIONS`): the middle, the ends, then the quarter points (a point within
@@ -395,12 +395,15 @@ def low_rank_tau(
     lnl = np.empty((data.shape[1], len(low_variances)))
     quad = np.empty_like(lnl)
     k = gram.shape[0]
+    m = np.empty_like(gram)  # refilled per value: (gram * s_i) * s_j in place, no temporaries
+    diag = np.diag_indices(k)
     for i, d in enumerate(low_variances):
         if np.any(d < 0):
             raise FgbiasError("the low-multipole spectrum must be non-negative")
         s = np.sqrt(d)
-        m = gram * s[:, None] * s[None, :]
-        m[np.diag_indices(k)] += 1.0
+        np.multiply(gram, s[:, None], out=m)
+        m *= s[None, :]
+        m[diag] += 1.0
         try:
             r = sla.cholesky(m, lower=True, overwrite_a=True, check_finite=False)
         except np.linalg.LinAlgError:  # pragma: no cover - I + PSD is positive definite

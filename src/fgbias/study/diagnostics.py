@@ -55,13 +55,15 @@ def residual_bins(z: np.ndarray, snr: np.ndarray, edges=SNR_EDGES) -> list[dict]
     return out
 
 
-def exact_chi2_from_tau_curve(likedir: Path, noise: str, r: float, tau: float) -> float | None:
+def exact_chi2_from_tau_curve(likedir: Path, noise: str, r: float, tau: float,
+                              sepdir: Path | None = None) -> float | None:
     """``chi2_per_n`` at ``(r, tau)`` from a tau likelihood folder, where that curve is exact there.
 
     The tau likelihood of the same map and hand-off at fixed ``r`` has already factorized
     ``S(r, tau_0) + N`` (its low-rank form is exact at ``tau_0`` and at its dense nodes; the
     dense form everywhere), so the diagnostic need not factorize it again.  Returns None when
-    the folder is for another hand-off or r, or the curve is not exact at ``tau``.
+    the folder is for another separation (``sepdir``, when given), hand-off or r, was computed
+    with a regularization, or the curve is not exact at ``tau``.
     """
     import csv
     import json
@@ -70,6 +72,11 @@ def exact_chi2_from_tau_curve(likedir: Path, noise: str, r: float, tau: float) -
     try:
         s = json.loads((likedir / "tau_summary.json").read_text())
     except (OSError, ValueError):
+        return None
+    inputs = s.get("inputs", {})
+    if float(inputs.get("regularization_uK2", 0.0)) != 0.0:
+        return None
+    if sepdir is not None and inputs.get("sepdir") != str(Path(sepdir).resolve()):
         return None
     timing = s.get("timing", {})
     exact_at = [float(t) for t in timing.get("exact_at", [])]
@@ -103,7 +110,7 @@ def diagnose(simdir: Path, sepdir: Path, noise: str, r: float, tau: float = 0.1,
 
     cmb, cov, mask, _ = _read_inputs(Path(sepdir), None, noise)
     truth = read_map(Path(simdir) / "truth" / "cmb.fits", to_unit=MAP_UNIT).maps
-    chi2 = None if tau_likedir is None else exact_chi2_from_tau_curve(Path(tau_likedir), noise, r, tau)
+    chi2 = None if tau_likedir is None else exact_chi2_from_tau_curve(Path(tau_likedir), noise, r, tau, sepdir)
     if chi2 is None:
         lik = PixelLikelihood(cmb, cov, mask)
         chi2 = float(np.ravel(lik.chi2(r=r, tau=tau))[0])
