@@ -377,3 +377,17 @@ def test_quick_benchmark_runs_both_paths_side_by_side():
         err = out[f"{what}_error"]
         assert err["max_abs_dlnl_3sigma"] <= lowrank.DLNL_TOLERANCE and abs(err["sigma_rel_change"]) <= 0.01
     assert out["r_points"] >= 1000 and out["tau_points"] >= 35
+
+
+def test_basis_cache_is_bounded_in_bytes(geometry, monkeypatch):
+    """Large bases (0.6 GB each at Nside 32, where r and tau use different cuts) are not kept
+    two at a time; small ones are."""
+    _, pix, _ = geometry
+    lowrank.clear_basis_cache()
+    a = lowrank.harmonic_basis(NSIDE, pix, 10)
+    b = lowrank.harmonic_basis(NSIDE, pix, 11, 10)
+    assert lowrank.harmonic_basis(NSIDE, pix, 10) is a and lowrank.harmonic_basis(NSIDE, pix, 11, 10) is b
+    monkeypatch.setattr(lowrank, "_CACHE_BYTES", 1.5 * b.y.nbytes)
+    c = lowrank.harmonic_basis(NSIDE, pix, 11)
+    assert len(lowrank._CACHE) == 1 and lowrank.harmonic_basis(NSIDE, pix, 11) is c
+    lowrank.clear_basis_cache()

@@ -137,8 +137,11 @@ MIN_L_CUT = 10
 MAX_MAPS = 4
 #: l_cut by cost: the largest with k <= RANK_BUDGET * n (see :func:`default_l_cut`).
 RANK_BUDGET = 0.25
-#: Harmonic bases kept in memory.
+#: Harmonic bases kept in memory: at most this many, and beyond the newest at most this many
+#: bytes in all (Nside 16: 40 MB each; Nside 32: 0.6 GB each, and r and tau use different cuts,
+#: so keeping both would raise the Nside-32 peak by 0.6 GB).
 _CACHE_SIZE = 2
+_CACHE_BYTES = 1.0e9
 #: r values evaluated together (bounds the (chunk, k) temporaries).
 _R_CHUNK = 256
 _LN2PI = math.log(2.0 * math.pi)
@@ -231,7 +234,7 @@ def harmonic_basis(nside: int, pixels: np.ndarray, l_cut: int, l_cut_b: int | No
     for arr in (basis.y, basis.ell, basis.b_mode, basis.weight):
         arr.setflags(write=False)
     _CACHE[key] = basis
-    while len(_CACHE) > _CACHE_SIZE:
+    while len(_CACHE) > _CACHE_SIZE or (len(_CACHE) > 1 and sum(b.y.nbytes for b in _CACHE.values()) > _CACHE_BYTES):
         _CACHE.popitem(last=False)
     return basis
 
