@@ -48,6 +48,8 @@ TARGET_PEAK_BYTES = 8e9
 #: White noise per Q/U pixel [uK_CMB]: the median posterior sigma of the study's separations
 #: at Nside 16 (Planck-like noise inflated by foreground marginalization).
 NOISE_UK = 0.42
+#: Timing fields of a low-rank curve that the benchmark reports.
+_LOWRANK_KEYS = ("l_cut", "l_cut_b", "modes", "exact_at", "check_dlnl")
 
 
 def _problem(nside: int, seed: int = 2024, noise: float = NOISE_UK):
@@ -121,7 +123,7 @@ def run(quick: bool = False) -> dict:
         out[f"{what}_cpu_ratio"] = float(cpu_d / cpu_f)
         out[f"{what}_points"] = int(cf.values.size)
         out[f"{what}_method"] = cf.timing.get("method")
-        out[f"{what}_lowrank"] = {k: cf.timing[k] for k in ("l_cut", "l_cut_b", "modes", "exact_at", "check_dlnl") if k in cf.timing}
+        out[f"{what}_lowrank"] = {k: cf.timing[k] for k in _LOWRANK_KEYS if k in cf.timing}
         out["dense"][f"{what}_curve_s"] = float(td)
         out[f"{what}_ratio"] = float(td / tf)
         out[f"{what}_error"] = _errors(cf, cd)
@@ -151,7 +153,7 @@ def _child(nside: int) -> None:  # pragma: no cover - run in a subprocess by run
         res[f"{what}_curve_s"] = t
         res[f"{what}_curve_cpu_s"] = cpu
         res[f"{what}_method"] = curve.timing.get("method")
-        res[f"{what}_lowrank"] = {k: curve.timing[k] for k in ("l_cut", "l_cut_b", "modes", "exact_at", "check_dlnl") if k in curve.timing}
+        res[f"{what}_lowrank"] = {k: curve.timing[k] for k in _LOWRANK_KEYS if k in curve.timing}
         res[f"{what}_summary"] = {k: curve.summary()[k] for k in ("mean", "sigma")}
     res["peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     print(json.dumps(res))

@@ -28,7 +28,7 @@ import typer
 
 from fgbias.errors import ConfigError, MapError
 
-__all__ = ["likelihood_cmd", "run_likelihood", "PARAMS"]
+__all__ = ["likelihood_cmd", "read_grid", "run_likelihood", "PARAMS"]
 
 PARAMS = ("r", "tau", "r,tau")
 
@@ -77,6 +77,15 @@ def _write_csv(path: Path, header: list[str], columns: list[np.ndarray], comment
         w.writerow(header)
         for row in zip(*columns):
             w.writerow([repr(float(x)) for x in row])
+
+
+def read_grid(path: Path) -> dict[str, np.ndarray]:
+    """A ``<param>_grid.csv`` written by :func:`run_likelihood` (``#`` comment line, then a CSV
+    header), as one float array per column."""
+    with open(path, newline="") as fh:
+        rows = [row for row in csv.reader(line for line in fh if not line.startswith("#"))]
+    head, body = rows[0], np.array(rows[1:], dtype=float)
+    return {h: body[:, i] for i, h in enumerate(head)}
 
 
 def run_likelihood(

@@ -65,8 +65,9 @@ def exact_chi2_from_tau_curve(likedir: Path, noise: str, r: float, tau: float,
     the folder is for another separation (``sepdir``, when given), hand-off or r, was computed
     with a regularization, or the curve is not exact at ``tau``.
     """
-    import csv
     import json
+
+    from fgbias.likelihood.cli import read_grid
 
     likedir = Path(likedir)
     try:
@@ -83,16 +84,11 @@ def exact_chi2_from_tau_curve(likedir: Path, noise: str, r: float, tau: float,
     if (s.get("noise") != noise or s.get("fixed", {}).get("r") is None or abs(float(s["fixed"]["r"]) - r) > 1e-12
             or not (timing.get("method") == "dense" or any(abs(t - tau) < 1e-9 for t in exact_at))):
         return None
-    with open(likedir / "tau_grid.csv", newline="") as fh:
-        rows = list(csv.reader(line for line in fh if not line.startswith("#")))
-    head = rows[0]
-    if "chi2_per_n" not in head:
+    grid = read_grid(likedir / "tau_grid.csv")
+    at = np.flatnonzero(np.abs(grid["tau"] - tau) < 1e-9)
+    if "chi2_per_n" not in grid or at.size == 0:
         return None
-    it, ic = head.index("tau"), head.index("chi2_per_n")
-    for row in rows[1:]:
-        if abs(float(row[it]) - tau) < 1e-9:
-            return float(row[ic])
-    return None
+    return float(grid["chi2_per_n"][at[0]])
 
 
 def diagnose(simdir: Path, sepdir: Path, noise: str, r: float, tau: float = 0.1,

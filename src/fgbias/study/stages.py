@@ -9,7 +9,6 @@ simulation task, as the paper holds the sky fixed and varies the model.
 
 from __future__ import annotations
 
-import csv
 import json
 from pathlib import Path
 
@@ -56,11 +55,10 @@ def separate_task(params: dict, inputs: dict[str, Path], workdir: Path) -> dict:
 
 
 def read_curve(path: Path) -> dict[str, np.ndarray]:
-    """A likelihood grid written by ``fgbias likelihood`` (``#`` comment line, then a CSV header)."""
-    with open(path, newline="") as fh:
-        rows = [row for row in csv.reader(line for line in fh if not line.startswith("#"))]
-    head, body = rows[0], np.array(rows[1:], dtype=float)
-    return {h: body[:, i] for i, h in enumerate(head)}
+    """A likelihood grid written by ``fgbias likelihood``: :func:`fgbias.likelihood.cli.read_grid`."""
+    from fgbias.likelihood.cli import read_grid
+
+    return read_grid(path)
 
 
 def likelihood_task(params: dict, inputs: dict[str, Path], workdir: Path) -> dict:
