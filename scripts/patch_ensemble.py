@@ -42,11 +42,16 @@ def unit_truth(geom, sm, params: dict) -> np.ndarray:
     return out
 
 
-def one(case, model, r: float, seed: int, realization: int, nside_beta: int, do_r: bool, sky=None) -> dict:
+def one(case, model, r: float, seed: int, realization: int, nside_beta: int, do_r: bool, sky=None,
+        noise: str = "response") -> dict:
     from fgbias.separation import separate, write_separation
+    from fgbias.separation.handoff import get_handoff
 
     t0 = time.perf_counter()
-    res = separate(sky.observation, model.model_copy(update={"nside_beta": nside_beta}), n_samples=0)
+    ref = sky.total if get_handoff(noise).needs_reference_sky else None
+    # a seed per realization, as the study uses: response_sim's noise draws differ from map to map
+    res = separate(sky.observation, model.model_copy(update={"nside_beta": nside_beta}), n_samples=0,
+                   reference_sky=ref, seed=seed + 1000 * realization)
     geom = res.geometry
     post = res.posterior
     truth = unit_truth(geom, res.model, sky.parameters)
@@ -54,7 +59,7 @@ def one(case, model, r: float, seed: int, realization: int, nside_beta: int, do_
     keep = sky.mask > 0.5
     resid = res.cmb.mean - sky.cmb
     row = {"test": case.id, "realization": realization, "nside_beta": nside_beta,
-           "amplitude_prior": res.model.amplitude_prior.name, "n_units": geom.n_units,
+           "amplitude_prior": res.model.amplitude_prior.name, "noise": noise, "n_units": geom.n_units,
            "near_bound": res.diagnostics["units_near_bound"], "far3": float(np.mean(np.abs(z) > 3)),
            "n_far3": int(np.sum(np.abs(z) > 3)), "n_z": int(z.size), "max_abs_z": float(np.max(np.abs(z))),
            "rms_q": float(np.sqrt(np.mean(resid[0, keep] ** 2))), "rms_u": float(np.sqrt(np.mean(resid[1, keep] ** 2))),
@@ -65,8 +70,11 @@ def one(case, model, r: float, seed: int, realization: int, nside_beta: int, do_
 
         with tempfile.TemporaryDirectory() as tmp:
             write_separation(res, Path(tmp) / "sep")
-            s = run_likelihood(Path(tmp) / "sep", "r", Path(tmp) / "like", tau=0.1)
-        row.update(r_ml=s.get("ml"), r_mean=s.get("mean"), r_sigma=s.get("sigma"))
+            s = run_likelihood(Path(tmp) / "sep", "r", Path(tmp) / "like", tau=0.1, noise=noise)
+            row.update(r_ml=s.get("ml"), r_mean=s.get("mean"), r_sigma=s.get("sigma"))
+            if noise != "response":  # the default hand-off on the same map, for the paired difference
+                s0 = run_likelihood(Path(tmp) / "sep", "r", Path(tmp) / "like0", tau=0.1, noise="response")
+                row.update(r_ml_response=s0.get("ml"), r_mean_response=s0.get("mean"), r_sigma_response=s0.get("sigma"))
     row["wall_s"] = time.perf_counter() - t0
     return row
 
@@ -111,6 +119,40 @@ def summarize(rows: list[dict], r_input: float = 0.1) -> str:
         lines.append(f"| {t} | {nb} | {sub[0]['amplitude_prior']} | {n} | {sum(r['near_bound'] for r in sub)} of "
                      f"{sum(r['n_units'] for r in sub)} | {nf}/{nz} = {nf / nz:.4f} (expected {0.0027 * nz:.1f}; "
                      f"P = {p_chance:.2f}) | {ms(dq)} | {ms(du)} | {ms(r_ml, '{:.4f}')} | {sig.mean():.4f} | {bias} |")
+    paired = [r for r in rows if r.get("r_ml_response") is not None]
+
+    def _vs_pixel(sub, key, sigma):
+        """Mean ± SE of (patch r_ML - per-pixel r_ML) over the realizations that have both, in sigma."""
+        d = np.array([r[key] - pix[(r["test"], r["realization"])]["r_ml"] for r in sub
+                      if pix.get((r["test"], r["realization"]), {}).get("r_ml") is not None and r is not pix.get((r["test"], r["realization"]))])
+        if d.size < 2:
+            return "-"
+        return f"{d.mean() / sigma:+.2f} ± {d.std(ddof=1) / np.sqrt(d.size) / sigma:.2f} (N = {d.size})"
+
+    if paired:
+        lines += ["", f"Hand-off {paired[0]['noise']} against the default (response) on the same maps: ML r mean ± SE, "
+                  "scatter (sd), bias in units of the mean sigma, the coverage of r_ML ± sigma (68% nominal), and the "
+                  "paired difference.", "",
+                  "| test | Nside_beta | N | hand-off | r_ML | sd | bias (sigma) | coverage | "
+                  "response r_ML | response bias (sigma) | response coverage | paired difference (sigma) | "
+                  "hand-off − per-pixel r_ML (sigma) | response − per-pixel r_ML (sigma) |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for t, nb in sorted({(r["test"], r["nside_beta"]) for r in paired}):
+            sub = [r for r in paired if r["test"] == t and r["nside_beta"] == nb]
+            a = np.array([r["r_ml"] for r in sub])
+            b = np.array([r["r_ml_response"] for r in sub])
+            sa = np.array([r["r_sigma"] for r in sub])
+            sb = np.array([r["r_sigma_response"] for r in sub])
+            n = a.size
+            se = lambda v: v.std(ddof=1) / np.sqrt(n)  # noqa: E731
+            cov_a, cov_b = np.mean(np.abs(a - r_input) <= sa), np.mean(np.abs(b - r_input) <= sb)
+            cse = np.sqrt(0.68 * 0.32 / n)
+            lines.append(f"| {t} | {nb} | {n} | {sub[0]['noise']} | {a.mean():.4f} ± {se(a):.4f} | {a.std(ddof=1):.4f} | "
+                         f"{(a.mean() - r_input) / sa.mean():+.2f} ± {se(a) / sa.mean():.2f} | {cov_a:.2f} (± {cse:.2f}) | "
+                         f"{b.mean():.4f} ± {se(b):.4f} | {(b.mean() - r_input) / sb.mean():+.2f} ± {se(b) / sb.mean():.2f} | "
+                         f"{cov_b:.2f} | {(a - b).mean() / sa.mean():+.2f} ± {se(a - b) / sa.mean():.2f} "
+                         f"({int(np.sum(a > b))} of {n} higher) | {_vs_pixel(sub, 'r_ml', sa.mean())} | "
+                         f"{_vs_pixel(sub, 'r_ml_response', sb.mean())} |")
     return "\n".join(lines)
 
 
@@ -126,6 +168,8 @@ def main(argv=None) -> int:
     ap.add_argument("--amplitude-prior", default=None, help="override the model's amplitude prior")
     ap.add_argument("--r", action="store_true", help="also the pixel likelihood of r (slow)")
     ap.add_argument("--r-nside-beta", default=None, help="with --r: only at these Nside_beta (default all)")
+    ap.add_argument("--noise", default="response", help="the hand-off of the r likelihood (response_sim: "
+                    "simulated about the simulator's sky)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     from fgbias.config import get_case
@@ -151,7 +195,7 @@ def main(argv=None) -> int:
             for nb in todo:
                 if nb > sky.nside:
                     continue
-                row = one(case, model, a.r_input, a.seed, i, nb, a.r and nb in r_nbs, sky=sky)
+                row = one(case, model, a.r_input, a.seed, i, nb, a.r and nb in r_nbs, sky=sky, noise=a.noise)
                 rows.append(row)
                 print(json.dumps(row), flush=True)
                 out.write_text(json.dumps({"args": vars(a), "rows": rows}, indent=1))

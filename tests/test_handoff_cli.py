@@ -21,7 +21,9 @@ def sepdir(tmp_path_factory):
 
 def test_separation_writes_every_handoff(sepdir):
     summary = json.loads((sepdir / "separation.json").read_text())
-    assert set(summary["handoffs"]) == set(HANDOFFS)
+    skipped = set(summary["diagnostics"].get("handoffs_skipped", []))
+    assert skipped == {n for n, h in HANDOFFS.items() if h.needs_reference_sky}  # no reference sky given
+    assert set(summary["handoffs"]) == set(HANDOFFS) - skipped
     for name, entry in summary["handoffs"].items():
         with h5py.File(sepdir / entry["file"]) as h5:
             assert h5.attrs["handoff"] == name and h5.attrs["unit"] == "uK_CMB^2"
@@ -61,3 +63,29 @@ def test_folder_with_only_the_posterior_covariance(sepdir, tmp_path, capsys):
     s = json.loads((tmp_path / "b" / "r_summary.json").read_text())
     assert s["noise"] == "marginal" and "cmb_cov.h5" in s["noise_note"]
     assert "note:" in capsys.readouterr().err
+
+
+def test_reference_sky_from_the_command_line(sepdir, tmp_path, capsys):
+    sim = sepdir.parent / "sim"
+    out = tmp_path / "sep_sim"
+    assert main(["separate", str(sim), "--out", str(out), "--samples", "0", "--nside-beta", "2", "--reference-sky"]) == 0
+    summary = json.loads((out / "separation.json").read_text())
+    assert set(summary["handoffs"]) == set(HANDOFFS)
+    like = tmp_path / "like_sim"
+    assert main(["likelihood", str(out), "--out", str(like), "--noise", "response_sim"]) == 0
+    assert json.loads((like / "r_summary.json").read_text())["noise"] == "response_sim"
+    # without it the hand-off is absent, and asking for it says how to get it, in one line
+    capsys.readouterr()
+    assert main(["likelihood", str(sepdir), "--out", str(tmp_path / "x"), "--noise", "response_sim"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "reference_sky" in err[0] and not (tmp_path / "x").exists()
+    # data without a noiseless sky are refused, in one line, before any computation
+    import shutil
+
+    bare = tmp_path / "bare"
+    shutil.copytree(sim, bare)
+    shutil.rmtree(bare / "truth")
+    capsys.readouterr()
+    assert main(["separate", str(bare), "--out", str(tmp_path / "y"), "--reference-sky"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "noiseless sky" in err[0] and not (tmp_path / "y").exists()

@@ -29,6 +29,7 @@ STREAMS = {
     "separation": 5,
     "gibbs": 6,
     "likelihood": 7,
+    "handoff": 8,
 }
 
 

@@ -42,8 +42,12 @@ def _read_inputs(sepdir: Path, mask_path: Path | None, noise: str = "marginal"):
         raise MapError(f"separation folder not found: {sepdir}")
     cov_path = sepdir / covariance_filename(noise)
     if not cov_path.is_file():
+        from fgbias.separation.handoff import HANDOFFS
+
+        how = ("it is computed only when the separation is given the noise-free sky (reference_sky)"
+               if noise in HANDOFFS and HANDOFFS[noise].needs_reference_sky else "separate again with this version of fgbias")
         raise MapError(f"{sepdir} has no covariance for the hand-off --noise {noise} ({cov_path.name}); "
-                       f"separate again with this version of fgbias, or choose --noise marginal")
+                       f"{how}, or choose --noise marginal")
     cmb = read_cmb_mean(sepdir / "cmb_mean.fits")
     cov = read_covariance(cov_path)
     mpath = Path(mask_path) if mask_path is not None else sepdir / "mask.fits"

@@ -110,6 +110,8 @@ def separate_cmd(
     progress: Annotated[bool, typer.Option("--progress", help="show a progress bar (gibbs)")] = False,
     full_sky: Annotated[bool, typer.Option("--full-sky", help="analyse every pixel: accept data without a mask")] = False,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="replace an existing output folder that fgbias wrote")] = False,
+    reference_sky: Annotated[bool, typer.Option("--reference-sky", help="SOURCE is a simulation folder: also the "
+                                                "hand-off simulated about its noiseless sky (response_sim)")] = False,
 ) -> None:
     """Bayesian parametric component separation: CMB mean map and covariance, spectral indices."""
     from fgbias.atomic import atomic_directory, check_output
@@ -122,8 +124,13 @@ def separate_cmd(
     check_output(out, overwrite, inputs=(source,))
     model, origin = resolve_model(source, case, nside_beta, qu_common, amplitude_prior)
     obs = read_observation(source, full_sky=full_sky)
+    ref = None
+    if reference_sky:
+        from fgbias.sky.simulate import read_noiseless_sky
+
+        ref = read_noiseless_sky(source, obs.names, obs.nside)
     result = separate(obs, model, sampler=sampler, n_samples=samples, seed=seed, n_chains=chains,
-                      burn_in=burn_in, progress=progress)
+                      burn_in=burn_in, progress=progress, reference_sky=ref)
     check_fit(result, source)
     extra = {"source": str(source), "model_from": origin, "resolved_model": model.model_dump(mode="json"),
              "full_sky": obs.mask is None, "provenance": provenance()}

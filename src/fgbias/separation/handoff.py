@@ -20,6 +20,15 @@ registered hand-off and writes each as its own covariance file
     foreground residual (the mean's offset from the truth that a wrong model leaves) stays
     where the study measures it: in the bias.
 
+``response_sim``
+    The same first-order covariance averaged over :data:`SIM_DRAWS` simulations ``sky + n*`` of
+    a known noise-free sky (``separate(..., reference_sky=...)``): in a simulation study the
+    simulator's sky.  Computed only when a reference sky is given.  On patches the ``response``
+    at the data leans towards the map's own noise and biases r low (issue 9; ``docs/patches.md``
+    section 5); this one does not.  Per pixel the response at the data leans the same way, by
+    less in r (issue 8's ensembles: -0.17 and -0.09 sigma): at Nside 8, 12 maps of test 1,
+    chi^2/n is 0.978 with ``response`` and 1.007 +- 0.013 with ``response_sim``.
+
 Choice of default: by the ensembles of ``docs/handoff.md`` (tests 1 and 2, r = 0 and 0.1,
 20+ realizations): ``response`` returns the input r within the acceptance of issue 8, ``marginal``
 does not.
@@ -32,7 +41,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Handoff", "HANDOFFS", "DEFAULT_HANDOFF", "register", "get_handoff", "handoff_names"]
+__all__ = ["Handoff", "HandoffContext", "HANDOFFS", "DEFAULT_HANDOFF", "SIM_DRAWS", "register", "get_handoff",
+           "handoff_names"]
 
 
 @dataclass(frozen=True)
@@ -47,22 +57,50 @@ class Handoff:
     summary : str
         One line for ``separation.json`` and the report.
     compute : callable
-        ``(model, unit_data, posterior) -> (U, P, P)`` covariance blocks in uK_CMB^2 from the
-        exact posterior (:class:`fgbias.separation.exact.UnitPosterior`).
+        ``(model, unit_data, posterior, context) -> (U, P, P)`` covariance blocks in uK_CMB^2
+        from the exact posterior (:class:`fgbias.separation.exact.UnitPosterior`) and a
+        :class:`HandoffContext`.
     needs_exact : bool
         Whether it needs the exact posterior's grids (not available beyond 3 free parameters
         per unit).
+    needs_reference_sky : bool
+        Whether it needs the noise-free sky (skipped, and listed in ``separation.json``
+        ``diagnostics.handoffs_skipped``, when none is given).
     """
 
     name: str
     summary: str
     compute: Callable[..., np.ndarray]
     needs_exact: bool = True
+    needs_reference_sky: bool = False
+
+
+@dataclass(frozen=True)
+class HandoffContext:
+    """What a hand-off may use beyond the posterior.
+
+    Attributes
+    ----------
+    rng : numpy.random.Generator
+        Its own stream (``fgbias.seeds.stream(seed, 'handoff', 0, name)``), for hand-offs that
+        simulate.
+    reference_sky : ndarray (U, P, C) or None
+        The noise-free sky in the unit layout, uK_RJ.
+    """
+
+    rng: np.random.Generator
+    reference_sky: np.ndarray | None = None
 
 
 HANDOFFS: dict[str, Handoff] = {}
 #: The hand-off ``fgbias likelihood`` and ``fgbias paper`` use unless told otherwise.
 DEFAULT_HANDOFF = "response"
+#: Simulations averaged by ``response_sim``: each costs one exact separation.  Its covariance is
+#: a mean of K first-order covariances whose random error biases r high, by an amount that falls
+#: as 1/K.  Measured (scripts/patch_noise_correlation.py kconv, 5 maps each): for the matched model
+#: (test 1, Nside_beta 2) K = 4 is within 0.05 sigma of K = 16; where a wrong prior holds the
+#: indices off the truth (F4) it is 0.28 +- 0.11 sigma above it, so use more there.
+SIM_DRAWS = 4
 
 
 def register(h: Handoff) -> Handoff:
@@ -86,17 +124,26 @@ def get_handoff(name: str) -> Handoff:
     return HANDOFFS[name]
 
 
-def _marginal(sm, data, post) -> np.ndarray:
+def _marginal(sm, data, post, ctx: HandoffContext) -> np.ndarray:
     return post.cmb_cov
 
 
-def _response(sm, data, post) -> np.ndarray:
+def _response(sm, data, post, ctx: HandoffContext) -> np.ndarray:
     from fgbias.separation.response import response_covariance
 
     return response_covariance(sm, data, post)[1]
+
+
+def _response_sim(sm, data, post, ctx: HandoffContext) -> np.ndarray:
+    from fgbias.separation.response import simulated_response_covariance
+
+    return simulated_response_covariance(sm, data, post, ctx.reference_sky, ctx.rng, SIM_DRAWS)
 
 
 register(Handoff("marginal", "index-marginalized posterior covariance of the CMB (the paper's recipe)", _marginal,
                  needs_exact=False))
 register(Handoff("response", "linear-response (frequentist) covariance of the posterior-mean CMB map, "
                              "J W^-1 J^T with J = Cov_post(a_cmb, A a) W", _response))
+register(Handoff("response_sim", f"linear-response covariance averaged over {SIM_DRAWS} simulations of the known "
+                                 "noise-free sky (not of the data: on patches the response at the data leans "
+                                 "towards the map's own noise)", _response_sim, needs_reference_sky=True))

@@ -13,17 +13,18 @@ at most three free parameters per unit; NaN otherwise).
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 
 from fgbias.config import ModelConfig
-from fgbias.errors import ConfigError
+from fgbias.errors import ConfigError, MapError
 from fgbias.observation import Observation
 from fgbias.products import CMBCovariance, CMBProduct
 from fgbias.seeds import stream
 from fgbias.separation import exact as E
 from fgbias.separation import gibbs as Gb
-from fgbias.separation.handoff import HANDOFFS
+from fgbias.separation.handoff import HANDOFFS, HandoffContext
 from fgbias.separation.model import MAX_EXACT_DIM, Geometry, SeparationModel, build_model, make_geometry, unit_data
 from fgbias.separation.result import Samples, SeparationResult
 
@@ -127,7 +128,7 @@ def near_bound(sm: SeparationModel, geom: Geometry, beta_mean: np.ndarray) -> di
 
 def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_samples: int = 1000, seed: int = 0,
              n_chains: int = 4, burn_in: int | None = None, progress: bool = False,
-             grid: E.GridSettings | None = None) -> SeparationResult:
+             grid: E.GridSettings | None = None, reference_sky: np.ndarray | None = None) -> SeparationResult:
     """Bayesian parametric component separation of ``obs`` with ``model``.
 
     Parameters
@@ -149,6 +150,10 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
         Show a progress bar (Gibbs).
     grid : GridSettings, optional
         Override the exact sampler's grid (default :data:`fgbias.separation.exact.DEFAULT_GRIDS`).
+    reference_sky : ndarray, shape of ``obs.maps``, optional
+        The noise-free sky of ``obs`` (Q/U per channel, uK_CMB like ``obs.maps``): the
+        simulator's sky in a simulation study.  Given, the hand-offs that simulate the map's
+        noise about it (``response_sim``) are computed too; otherwise they are skipped.
 
     Returns
     -------
@@ -160,6 +165,11 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
         (ConfigError / MapError) for bad input, with a one-line message naming the value.
     """
     _check_args(sampler, n_samples, n_chains, burn_in, seed)
+    if reference_sky is not None:
+        reference_sky = np.asarray(reference_sky, dtype=np.float64)
+        if reference_sky.shape != np.shape(obs.maps) or not np.all(np.isfinite(reference_sky)):
+            raise MapError(f"reference_sky must be finite with the shape of the observation's maps "
+                           f"{np.shape(obs.maps)}, got {reference_sky.shape}")
     t_start = time.perf_counter()
     learned = None
     if isinstance(model, ModelConfig) and model.index_prior == "empirical_bayes":
@@ -179,7 +189,8 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
         diagnostics["index_prior"] = learned
         timings["index_prior_s"] = learned["wall_s"]
     grid_info: dict = {"free_parameters_per_unit": sm.n_dim}
-    settings = {"sampler": sampler, "n_samples": int(n_samples), "seed": int(seed)}
+    settings = {"sampler": sampler, "n_samples": int(n_samples), "seed": int(seed),
+                "reference_sky": reference_sky is not None}
     post = None
     if sampler == "exact" or sm.n_dim <= MAX_EXACT_DIM:
         t0 = time.perf_counter()
@@ -250,13 +261,17 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
     # with Gibbs they come from the exact grid, as the evidence does
     handoff_cov = {}
     t0 = time.perf_counter()
+    ref_units = None
+    if reference_sky is not None:  # the same channels and unit layout as the data
+        ref_units = unit_data(replace(obs, maps=reference_sky).select(model.channels), geom)[0]
     for name, h in HANDOFFS.items():
         if name == "marginal":
             continue
-        if post is None and h.needs_exact:
+        if (post is None and h.needs_exact) or (ref_units is None and h.needs_reference_sky):
             diagnostics.setdefault("handoffs_skipped", []).append(name)
             continue
-        handoff_cov[name] = _covariance(geom, h.compute(sm, data, post))
+        ctx = HandoffContext(stream(seed, "handoff", 0, name), ref_units)
+        handoff_cov[name] = _covariance(geom, h.compute(sm, data, post, ctx))
     timings["handoffs_s"] = time.perf_counter() - t0
     diagnostics.update(near_bound(sm, geom, beta_mean))
     bm, bs, units = _beta_maps(sm, geom, beta_mean, beta_var)

@@ -54,7 +54,7 @@ from fgbias.separation import grid as G
 from fgbias.separation import linalg
 from fgbias.separation.model import SeparationModel
 
-__all__ = ["response_covariance", "posterior_mean_sky"]
+__all__ = ["response_covariance", "posterior_mean_sky", "simulated_response_covariance"]
 
 
 def _mix(cols: list[np.ndarray], amps: list[np.ndarray]) -> np.ndarray:
@@ -166,3 +166,53 @@ def posterior_mean_sky(sm: SeparationModel, data, post, target: int = 4_000_000)
     """``E[A(beta) a | d]`` per unit, element and channel (U, P, C) in uK_RJ: the fitted sky
     (what a parametric bootstrap re-simulates noise around)."""
     return _over_grids(sm, data, post, target)[2]
+
+
+def simulated_response_covariance(sm: SeparationModel, data, post, sky: np.ndarray, rng: np.random.Generator,
+                                  draws: int, target: int = 4_000_000) -> np.ndarray:
+    """The response covariance averaged over simulations of a known noise-free sky.
+
+    ``N = (1/K) sum_k J(d*_k) W^-1 J(d*_k)^T`` with ``d*_k = sky + n*_k``, ``n*_k ~ N(0, W^-1)``
+    drawn from ``rng``, and ``J(d*)`` the response at ``d*`` (the exact sampler run again on it,
+    with the same model and grid settings).  It is the same first-order covariance as
+    :func:`response_covariance`, taken where it does not depend on the map's own noise.
+
+    Why (issue 9; ``docs/patches.md`` section 5): on patches, ``J`` at the data contains the
+    shared index's coherent mode ``Cov_beta(a_hat_cmb,e, s_hat_f)``, whose element weights
+    ``dG_e/dbeta d_e`` carry the fitted foreground amplitudes' noise; that noise is correlated with
+    the CMB estimate's noise in the same element (through ``(M^-1)_fg,cmb``), so ``N`` leans
+    towards the map's own noise: chi^2/n 0.985 and r low by 0.43 sigma on test 1 at Nside_beta 2,
+    both removed when ``N`` comes from an independent noise realization of the same sky.  The
+    fitted sky cannot stand in for ``sky``: its foreground amplitudes carry the same noise
+    (measured: no change in r).  Any unbiased estimate of the foreground amplitudes from the
+    data is correlated with the CMB estimate where ``(M^-1)_fg,cmb != 0``, so ``sky`` must come
+    from outside the data: the simulator's sky in a simulation study, a sky model otherwise.
+
+    Parameters
+    ----------
+    sm, data, post
+        As for :func:`response_covariance`.
+    sky : ndarray (U, P, C)
+        The noise-free sky per unit, element and channel, uK_RJ (the layout of the unit data).
+    rng : numpy.random.Generator
+    draws : int
+        Simulations ``K`` (at least 1).
+
+    Returns
+    -------
+    ndarray (U, P, P)
+        uK_CMB^2.
+    """
+    from fgbias.separation.exact import UnitData, run_exact
+
+    if int(draws) < 1:
+        raise ValueError(f"draws must be at least 1, got {draws}")
+    w = np.swapaxes(data.wT, 1, 2)  # (U, Pw, C), 1/uK_RJ^2
+    sigma = 1.0 / np.sqrt(w)
+    acc = None
+    for _ in range(int(draws)):
+        data_k = UnitData.build(sky + sigma * rng.standard_normal(sky.shape), w)
+        post_k = run_exact(sm, data_k, post.settings)
+        cov = response_covariance(sm, data_k, post_k, target)[1]
+        acc = cov if acc is None else acc + cov
+    return acc / int(draws)

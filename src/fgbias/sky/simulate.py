@@ -220,3 +220,38 @@ def write_simulation(sky: SimulatedSky, out: str | Path, overwrite: bool = False
                    "streams": "SeedSequence(seed, spawn_key=(stream, realization, crc32(channel)))"},
             case=sky.case.id, r=sky.r, nside=sky.nside))
     return out
+
+
+def read_noiseless_sky(simdir: str | Path, names, nside: int) -> np.ndarray:
+    """The noiseless sky of a simulation folder written by :func:`write_simulation`.
+
+    Parameters
+    ----------
+    simdir : path
+        The folder (``truth/<channel>/total.fits``).
+    names : sequence of str
+        Channels, in the order wanted (an observation's ``names``).
+    nside : int
+
+    Returns
+    -------
+    ndarray (C, 2, npix)
+        Q/U in uK_CMB: what the ``response_sim`` hand-off simulates the noise about.
+
+    Raises
+    ------
+    MapError
+        When the folder has no noiseless sky for a channel (not a simulation folder).
+    """
+    from fgbias.errors import MapError
+    from fgbias.io import read_map
+
+    simdir = Path(simdir)
+    out = []
+    for name in names:
+        path = simdir / "truth" / name / "total.fits"
+        if not path.is_file():
+            raise MapError(f"{simdir} has no noiseless sky for channel {name} ({path.relative_to(simdir)}): "
+                           f"a reference sky needs a simulation folder written by fgbias simulate")
+        out.append(read_map(path, unit=MAP_UNIT, nside=nside, what=f"noiseless sky of {name}").maps)
+    return np.stack(out)

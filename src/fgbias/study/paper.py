@@ -121,9 +121,11 @@ class CellTasks:
 
 def build_tasks(cfg: StudyConfig) -> tuple[list[Task], list[CellTasks]]:
     """The task graph of a study (deduplicated: shared simulations appear once)."""
+    from fgbias.separation.handoff import get_handoff
     from fgbias.study import stages
 
     cases = resolve_cases(cfg.cases)
+    reference = any(get_handoff(n).needs_reference_sky for n in cfg.noise)
     tasks: dict[str, Task] = {}
     cells = []
     for k in range(cfg.realizations):
@@ -141,7 +143,10 @@ def build_tasks(cfg: StudyConfig) -> tuple[list[Task], list[CellTasks]]:
                     name=f"separate/case={case.id}/r={r:g}/real={k}",
                     func="fgbias.study.stages:separate_task",
                     params={"model": case_n.model.model_dump(mode="json"), "sampler": cfg.sampler,
-                            "samples": cfg.samples, "seed": cfg.seed + 1000 * k, "options": cfg.separation_options},
+                            "samples": cfg.samples, "seed": cfg.seed + 1000 * k, "options": cfg.separation_options,
+                            # hand-offs simulated about the known sky get the simulator's sky; the
+                            # key is absent otherwise, so the cache of every other study is unchanged
+                            **({"reference_sky": True} if reference else {})},
                     deps=(sim.key,), code_deps=stages.SEP_CODE,
                 )
                 lt = (Task(name=f"likelihood_tau/case={case.id}/r={r:g}/real={k}",

@@ -44,11 +44,14 @@ def separate_task(params: dict, inputs: dict[str, Path], workdir: Path) -> dict:
     from fgbias.config import ModelConfig
     from fgbias.observation import read_observation
     from fgbias.separation import separate, write_separation
+    from fgbias.sky.simulate import read_noiseless_sky
 
-    obs = read_observation(_only(inputs) / "sim")
+    simdir = _only(inputs) / "sim"
+    obs = read_observation(simdir)
     model = ModelConfig.model_validate(params["model"])
+    ref = read_noiseless_sky(simdir, obs.names, obs.nside) if params.get("reference_sky") else None
     result = separate(obs, model, sampler=params["sampler"], n_samples=params["samples"], seed=params["seed"],
-                      **params.get("options", {}))
+                      reference_sky=ref, **params.get("options", {}))
     write_separation(result, Path(workdir) / "separation")
     summary = json.loads((Path(workdir) / "separation" / "separation.json").read_text())
     return {"timings": summary.get("timings", {}), "sampler": params["sampler"]}

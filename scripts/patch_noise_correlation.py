@@ -1,0 +1,158 @@
+"""Why r comes back low with the indices on patches: swap one ingredient of the hand-off (issue 9).
+
+Two measurements on the same maps (test T, Nside 16, r = 0.1, seed 2012, indices at Nside_beta NB):
+
+``scale``
+    The response covariance split as ``N = N_0 + (N - N_0)``, ``N_0`` the fixed-index GLS
+    variance at the posterior indices (diagonal) and ``N - N_0`` the index-induced part; the ML r
+    with ``N_0 + alpha (N - N_0)`` for each alpha: how much the *size* of the coherent part matters.
+``indep``
+    The map ``m(d)`` with its own ``N(d)`` (the default hand-off) and with ``N(d')``, ``d'`` the same
+    sky with an independent noise realization: whether ``N``'s dependence on the map's own noise
+    moves r (docs/patches.md section 5).
+``kconv``
+    The map with its own ``N`` and with ``response_sim`` averaged over K = K1, K2, ... simulations
+    of the known sky (cumulative draws from one stream per realization): whether the simulated
+    covariance has converged at the default K (``fgbias.separation.handoff.SIM_DRAWS``).
+
+Usage::
+
+    python scripts/patch_noise_correlation.py scale T NB REALIZATIONS(comma list) ALPHAS(comma list) OUT.json
+    python scripts/patch_noise_correlation.py indep T NB FIRST STOP OUT.json
+    python scripts/patch_noise_correlation.py kconv T NB FIRST STOP K1,K2,... OUT.json
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+
+import numpy as np
+
+from fgbias.config import get_case
+from fgbias.likelihood.pixlike import PixelLikelihood
+from fgbias.separation import grid as G
+from fgbias.separation import linalg, separate
+from fgbias.separation import response as R
+from fgbias.separation.pipeline import _covariance
+from fgbias.sky.simulate import simulate
+
+
+def _split_unit(sm, data, lo, hi, n):
+    """(N, N_0) of one batch of units: the response covariance and its fixed-index part.
+
+    The same sums as :func:`fgbias.separation.response._unit_response` (checked against it in
+    ``main``), with the diagonal ``E_beta[h] W E_beta[h]`` kept apart.
+    """
+    from fgbias.separation.exact import conditional_on_nodes
+
+    u, dim = lo.shape
+    shape = (u,) + (n,) * dim
+    cols, cond, _, lnp = conditional_on_nodes(sm, data, lo, hi, n)
+    p, _ = G.normalized_weights(lnp, G.log_trapezoid_weights(lo, hi, n))
+    ok = p > 0
+    p_el = data.n_elem
+    a_hat = [np.broadcast_to(a, shape + (p_el,)) for a in cond.mean()]
+    s_hat = np.where(ok[..., None, None], R._mix(cols, a_hat).reshape(u, p.shape[1], p_el, -1), 0.0)
+    cmb = np.where(ok[..., None], a_hat[-1].reshape(u, p.shape[1], p_el), 0.0)
+    zero = np.zeros_like(cond.inv_diag[-1])
+    x = linalg.backward(cond.L, cond.inv_diag, [zero] * (cond.k - 1) + [cond.inv_diag[-1]])
+    h = R._mix(cols, [np.broadcast_to(xi, shape + (cond.pw,)) for xi in x]).reshape(u, p.shape[1], cond.pw, -1)
+    h = np.where(ok[..., None, None], h, 0.0)
+    mean = np.einsum("ug,ugp->up", p, cmb)
+    s_bar = np.einsum("ug,ugpc->upc", p, s_hat)
+    kk = np.einsum("ug,uge,ugfc->uefc", p, cmb - mean[:, None, :], s_hat - s_bar[:, None])
+    h_mean = np.broadcast_to(np.einsum("ug,ugpc->upc", p, h), (u, p_el, kk.shape[-1]))
+    w = np.broadcast_to(np.swapaxes(data.wT, 1, 2), (u, p_el, kk.shape[-1]))
+    idx = np.arange(p_el)
+    cov0 = np.zeros((u, p_el, p_el))
+    cov0[:, idx, idx] = np.einsum("uec,uec,uec->ue", h_mean, w, h_mean)
+    kk[:, idx, idx, :] += h_mean
+    return np.einsum("uefc,ufc,ugfc->ueg", kk, w, kk), cov0
+
+
+def split_response(sm, data, post, target: int = 4_000_000):
+    u, p_el, c = data.n_units, data.n_elem, data.wT.shape[1]
+    cov, cov0 = np.empty((u, p_el, p_el)), np.empty((u, p_el, p_el))
+    for g in post.grids:
+        n = g.n if sm.n_dim else 1
+        chunk = int(max(1, target // (max(1, n**sm.n_dim) * p_el * max(p_el, c) * c)))
+        for start in range(0, g.index.size, chunk):
+            sl = slice(start, min(g.index.size, start + chunk))
+            cov[g.index[sl]], cov0[g.index[sl]] = _split_unit(sm, data.take(g.index[sl]), g.lo[sl], g.hi[sl], n)
+    return cov, cov0
+
+
+def r_of(cmb, cov, mask) -> dict:
+    like = PixelLikelihood(cmb, cov, mask)
+    cur = like.r_curve(tau=0.1)
+    s = cur.summary()
+    return {"ml": cur.max_likelihood()[0], "mean": s["mean"], "sigma": s["sigma"],
+            "chi2n": float(np.ravel(like.chi2(r=0.1, tau=0.1))[0])}
+
+
+def k_covariances(res, sky, model, ks, seed: int) -> dict:
+    """``response_sim`` covariances averaged over the first K simulations, for each K in ``ks``."""
+    from fgbias.separation.model import unit_data
+    from fgbias.separation.response import simulated_response_covariance
+
+    ref = unit_data(dataclasses.replace(sky.observation, maps=sky.total).select(model.channels), res.geometry)[0]
+    rng = np.random.default_rng(seed)
+    acc, out = None, {}
+    for k in range(1, max(ks) + 1):
+        c = simulated_response_covariance(res.model, res.unit_data, res.posterior, ref, rng, 1)
+        acc = c if acc is None else acc + c
+        if k in ks:
+            out[f"K{k}"] = _covariance(res.geometry, acc / k)
+    return out
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    mode, test, nb = argv[0], argv[1], int(argv[2])
+    case = get_case(test)
+    model = case.model.model_copy(update={"nside_beta": nb})
+    rows = []
+    if mode == "scale":
+        reals, alphas, out = [int(x) for x in argv[3].split(",")], [float(a) for a in argv[4].split(",")], argv[5]
+    elif mode == "kconv":
+        reals, ks, out = range(int(argv[3]), int(argv[4])), [int(k) for k in argv[5].split(",")], argv[6]
+    else:
+        reals, out = range(int(argv[3]), int(argv[4])), argv[5]
+    for i in reals:
+        t0 = time.time()
+        sky = simulate(case, 0.1, 2012, realization=i)
+        res = separate(sky.observation, model, n_samples=0)
+        row = {"real": i}
+        if mode == "scale":
+            cov, cov0 = split_response(res.model, res.unit_data, res.posterior)
+            ref = res.handoff_covariances["response"].variance
+            assert np.allclose(_covariance(res.geometry, cov).variance, ref, rtol=1e-12, atol=0)
+            for a in alphas:
+                s = r_of(res.cmb.mean, _covariance(res.geometry, cov0 + a * (cov - cov0)), sky.mask)
+                row.update({f"{k}_{a}": v for k, v in s.items()})
+        elif mode == "kconv":
+            covs = {"own": res.handoff_covariances["response"], **k_covariances(res, sky, model, ks, 31_000 + i)}
+            for tag, cov in covs.items():
+                s = r_of(res.cmb.mean, cov, sky.mask)
+                row.update({"ml_" + tag: s["ml"], "mean_" + tag: s["mean"], "sig_" + tag: s["sigma"],
+                            "chi2n_" + tag: s["chi2n"]})
+        else:
+            rng = np.random.default_rng(90_000 + i)
+            o2 = dataclasses.replace(sky.observation, maps=sky.total + sky.observation.sigma * rng.standard_normal(sky.total.shape))
+            res2 = separate(o2, model, n_samples=0)
+            for tag, cov in (("own", res.handoff_covariances["response"]), ("indep", res2.handoff_covariances["response"])):
+                s = r_of(res.cmb.mean, cov, sky.mask)
+                row.update({"ml_" + tag: s["ml"], "sig_" + tag: s["sigma"], "chi2n_" + tag: s["chi2n"]})
+        row["s"] = time.time() - t0
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+        with open(out, "w") as fh:
+            json.dump(rows, fh, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
