@@ -60,7 +60,7 @@ def test_simulated_response_is_calibrated_where_the_data_response_leans_to_the_n
 
     Measured (seed 2012, realizations 0-11): chi^2/n 0.985 +- 0.011 with ``response`` and
     0.993 +- 0.011 with ``response_sim``; paired difference +0.0086 +- 0.0023 (10 of 12 maps
-    higher).  At Nside 16 (20 maps): 0.985 and 0.999, and the ML r moves up by 0.43 sigma.
+    higher).  At Nside 16 (20 maps, N from one independent noise realization): 0.985 and 0.999, ML r up 0.43 sigma.
     """
     case = get_case("1")
     model = case.model.model_copy(update={"nside_beta": 2})

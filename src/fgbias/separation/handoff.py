@@ -25,9 +25,11 @@ registered hand-off and writes each as its own covariance file
     a known noise-free sky (``separate(..., reference_sky=...)``): in a simulation study the
     simulator's sky.  Computed only when a reference sky is given.  On patches the ``response``
     at the data leans towards the map's own noise and biases r low (issue 9; ``docs/patches.md``
-    section 5); this one does not.  Per pixel the response at the data leans the same way, by
-    less in r (issue 8's ensembles: -0.17 and -0.09 sigma): at Nside 8, 12 maps of test 1,
-    chi^2/n is 0.978 with ``response`` and 1.007 +- 0.013 with ``response_sim``.
+    section 5); this one does not.  Per pixel its random error is large (each pixel's response
+    depends on that pixel's own index posterior), which biases r high with few simulations; there
+    ``response`` stays the hand-off (issue 8's ensembles: -0.17 and -0.09 sigma).  At Nside 8, 12
+    maps of test 1 per pixel, chi^2/n is 0.978 with ``response`` and 1.007 +- 0.013 with
+    ``response_sim``.
 
 Choice of default: by the ensembles of ``docs/handoff.md`` (tests 1 and 2, r = 0 and 0.1,
 20+ realizations): ``response`` returns the input r within the acceptance of issue 8, ``marginal``
