@@ -123,8 +123,9 @@ def summarize(rows: list[dict], r_input: float = 0.1) -> str:
 
     def _vs_pixel(sub, key, sigma):
         """Mean ± SE of (patch r_ML - per-pixel r_ML) over the realizations that have both, in sigma."""
-        d = np.array([r[key] - pix[(r["test"], r["realization"])]["r_ml"] for r in sub
-                      if pix.get((r["test"], r["realization"]), {}).get("r_ml") is not None and r is not pix.get((r["test"], r["realization"]))])
+        base = [pix.get((r["test"], r["realization"])) for r in sub]
+        d = np.array([r[key] - b["r_ml"] for r, b in zip(sub, base)
+                      if b is not None and b is not r and b.get("r_ml") is not None])
         if d.size < 2:
             return "-"
         return f"{d.mean() / sigma:+.2f} ± {d.std(ddof=1) / np.sqrt(d.size) / sigma:.2f} (N = {d.size})"

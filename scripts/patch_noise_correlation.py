@@ -33,55 +33,19 @@ import numpy as np
 
 from fgbias.config import get_case
 from fgbias.likelihood.pixlike import PixelLikelihood
-from fgbias.separation import grid as G
-from fgbias.separation import linalg, separate
-from fgbias.separation import response as R
+from fgbias.separation import separate
 from fgbias.separation.pipeline import _covariance
 from fgbias.sky.simulate import simulate
 
 
-def _split_unit(sm, data, lo, hi, n):
-    """(N, N_0) of one batch of units: the response covariance and its fixed-index part.
+def split_response(res):
+    """(N, N_0) per unit: the response covariance and its fixed-index part as a diagonal block."""
+    from fgbias.separation.response import response_parts
 
-    The same sums as :func:`fgbias.separation.response._unit_response` (checked against it in
-    ``main``), with the diagonal ``E_beta[h] W E_beta[h]`` kept apart.
-    """
-    from fgbias.separation.exact import conditional_on_nodes
-
-    u, dim = lo.shape
-    shape = (u,) + (n,) * dim
-    cols, cond, _, lnp = conditional_on_nodes(sm, data, lo, hi, n)
-    p, _ = G.normalized_weights(lnp, G.log_trapezoid_weights(lo, hi, n))
-    ok = p > 0
-    p_el = data.n_elem
-    a_hat = [np.broadcast_to(a, shape + (p_el,)) for a in cond.mean()]
-    s_hat = np.where(ok[..., None, None], R._mix(cols, a_hat).reshape(u, p.shape[1], p_el, -1), 0.0)
-    cmb = np.where(ok[..., None], a_hat[-1].reshape(u, p.shape[1], p_el), 0.0)
-    zero = np.zeros_like(cond.inv_diag[-1])
-    x = linalg.backward(cond.L, cond.inv_diag, [zero] * (cond.k - 1) + [cond.inv_diag[-1]])
-    h = R._mix(cols, [np.broadcast_to(xi, shape + (cond.pw,)) for xi in x]).reshape(u, p.shape[1], cond.pw, -1)
-    h = np.where(ok[..., None, None], h, 0.0)
-    mean = np.einsum("ug,ugp->up", p, cmb)
-    s_bar = np.einsum("ug,ugpc->upc", p, s_hat)
-    kk = np.einsum("ug,uge,ugfc->uefc", p, cmb - mean[:, None, :], s_hat - s_bar[:, None])
-    h_mean = np.broadcast_to(np.einsum("ug,ugpc->upc", p, h), (u, p_el, kk.shape[-1]))
-    w = np.broadcast_to(np.swapaxes(data.wT, 1, 2), (u, p_el, kk.shape[-1]))
-    idx = np.arange(p_el)
-    cov0 = np.zeros((u, p_el, p_el))
-    cov0[:, idx, idx] = np.einsum("uec,uec,uec->ue", h_mean, w, h_mean)
-    kk[:, idx, idx, :] += h_mean
-    return np.einsum("uefc,ufc,ugfc->ueg", kk, w, kk), cov0
-
-
-def split_response(sm, data, post, target: int = 4_000_000):
-    u, p_el, c = data.n_units, data.n_elem, data.wT.shape[1]
-    cov, cov0 = np.empty((u, p_el, p_el)), np.empty((u, p_el, p_el))
-    for g in post.grids:
-        n = g.n if sm.n_dim else 1
-        chunk = int(max(1, target // (max(1, n**sm.n_dim) * p_el * max(p_el, c) * c)))
-        for start in range(0, g.index.size, chunk):
-            sl = slice(start, min(g.index.size, start + chunk))
-            cov[g.index[sl]], cov0[g.index[sl]] = _split_unit(sm, data.take(g.index[sl]), g.lo[sl], g.hi[sl], n)
+    cov, fixed = response_parts(res.model, res.unit_data, res.posterior)
+    cov0 = np.zeros_like(cov)
+    idx = np.arange(cov.shape[1])
+    cov0[:, idx, idx] = fixed
     return cov, cov0
 
 
@@ -127,9 +91,7 @@ def main(argv=None) -> int:
         res = separate(sky.observation, model, n_samples=0)
         row = {"real": i}
         if mode == "scale":
-            cov, cov0 = split_response(res.model, res.unit_data, res.posterior)
-            ref = res.handoff_covariances["response"].variance
-            assert np.allclose(_covariance(res.geometry, cov).variance, ref, rtol=1e-12, atol=0)
+            cov, cov0 = split_response(res)
             for a in alphas:
                 s = r_of(res.cmb.mean, _covariance(res.geometry, cov0 + a * (cov - cov0)), sky.mask)
                 row.update({f"{k}_{a}": v for k, v in s.items()})

@@ -54,7 +54,7 @@ from fgbias.separation import grid as G
 from fgbias.separation import linalg
 from fgbias.separation.model import SeparationModel
 
-__all__ = ["response_covariance", "posterior_mean_sky", "simulated_response_covariance"]
+__all__ = ["response_covariance", "posterior_mean_sky", "response_parts", "simulated_response_covariance"]
 
 
 def _mix(cols: list[np.ndarray], amps: list[np.ndarray]) -> np.ndarray:
@@ -82,8 +82,9 @@ def _mix(cols: list[np.ndarray], amps: list[np.ndarray]) -> np.ndarray:
 
 
 def _unit_response(sm: SeparationModel, data, lo: np.ndarray, hi: np.ndarray, n: int):
-    """Posterior mean (U, P), response covariance (U, P, P) and posterior-mean model sky (U, P, C)
-    of one batch of units on their grids."""
+    """Posterior mean (U, P), response covariance (U, P, P), posterior-mean model sky (U, P, C)
+    and the covariance's fixed-index part (U, P; the diagonal ``E_beta[h] W E_beta[h]``) of one
+    batch of units on their grids."""
     u, dim = lo.shape
     from fgbias.separation.exact import conditional_on_nodes
 
@@ -117,7 +118,8 @@ def _unit_response(sm: SeparationModel, data, lo: np.ndarray, hi: np.ndarray, n:
     kk[:, idx, idx, :] += h_mean
     w = np.broadcast_to(np.swapaxes(data.wT, 1, 2), (u, p_el, kk.shape[-1]))  # (U, P, C)
     cov = np.einsum("uefc,ufc,ugfc->ueg", kk, w, kk)
-    return mean, cov, s_bar
+    fixed = np.einsum("uec,uec,uec->ue", h_mean, w, h_mean)
+    return mean, cov, s_bar, fixed
 
 
 def _over_grids(sm: SeparationModel, data, post, target: int):
@@ -127,6 +129,7 @@ def _over_grids(sm: SeparationModel, data, post, target: int):
     mean = np.empty((u, p_el))
     cov = np.empty((u, p_el, p_el))
     sky = np.empty((u, p_el, c))
+    fixed = np.empty((u, p_el))
     dim = sm.n_dim
     for g in post.grids:
         n = g.n if dim else 1
@@ -135,8 +138,8 @@ def _over_grids(sm: SeparationModel, data, post, target: int):
         for start in range(0, g.index.size, chunk):
             sl = slice(start, min(g.index.size, start + chunk))
             idx = g.index[sl]
-            mean[idx], cov[idx], sky[idx] = _unit_response(sm, data.take(idx), g.lo[sl], g.hi[sl], n)
-    return mean, cov, sky
+            mean[idx], cov[idx], sky[idx], fixed[idx] = _unit_response(sm, data.take(idx), g.lo[sl], g.hi[sl], n)
+    return mean, cov, sky, fixed
 
 
 def response_covariance(sm: SeparationModel, data, post, target: int = 4_000_000) -> tuple[np.ndarray, np.ndarray]:
@@ -158,7 +161,7 @@ def response_covariance(sm: SeparationModel, data, post, target: int = 4_000_000
     cov : ndarray (U, P, P)
         ``J W^-1 J^T``, uK_CMB^2.
     """
-    mean, cov, _ = _over_grids(sm, data, post, target)
+    mean, cov, _, _ = _over_grids(sm, data, post, target)
     return mean, cov
 
 
@@ -166,6 +169,15 @@ def posterior_mean_sky(sm: SeparationModel, data, post, target: int = 4_000_000)
     """``E[A(beta) a | d]`` per unit, element and channel (U, P, C) in uK_RJ: the fitted sky
     (what a parametric bootstrap re-simulates noise around)."""
     return _over_grids(sm, data, post, target)[2]
+
+
+def response_parts(sm: SeparationModel, data, post, target: int = 4_000_000) -> tuple[np.ndarray, np.ndarray]:
+    """The response covariance (U, P, P) and the part of it that the indices' uncertainty does not
+    make, the diagonal ``E_beta[h_e] W E_beta[h_e]`` (U, P), both uK_CMB^2: the GLS variance at the
+    posterior indices to first order; their difference is the index-induced part
+    (``scripts/patch_noise_correlation.py scale`` scales it)."""
+    _, cov, _, fixed = _over_grids(sm, data, post, target)
+    return cov, fixed
 
 
 def simulated_response_covariance(sm: SeparationModel, data, post, sky: np.ndarray, rng: np.random.Generator,
