@@ -14,12 +14,16 @@ Two measurements on the same maps (test T, Nside 16, r = 0.1, seed 2012, indices
     The map with its own ``N`` and with ``response_sim`` averaged over K = K1, K2, ... simulations
     of the known sky (cumulative draws from one stream per realization): whether the simulated
     covariance has converged at the default K (``fgbias.separation.handoff.SIM_DRAWS``).
+``kanti``
+    The same with antithetic pairs ``+n*, -n*`` (K even; another stream, so the draws are
+    independent of ``kconv``'s on the same maps).
 
 Usage::
 
     python scripts/patch_noise_correlation.py scale T NB REALIZATIONS(comma list) ALPHAS(comma list) OUT.json
     python scripts/patch_noise_correlation.py indep T NB FIRST STOP OUT.json
     python scripts/patch_noise_correlation.py kconv T NB FIRST STOP K1,K2,... OUT.json
+    python scripts/patch_noise_correlation.py kanti T NB FIRST STOP K1,K2,... OUT.json   (K even)
 """
 
 from __future__ import annotations
@@ -57,16 +61,19 @@ def r_of(cmb, cov, mask) -> dict:
             "chi2n": float(np.ravel(like.chi2(r=0.1, tau=0.1))[0])}
 
 
-def k_covariances(res, sky, model, ks, seed: int) -> dict:
-    """``response_sim`` covariances averaged over the first K simulations, for each K in ``ks``."""
+def k_covariances(res, sky, model, ks, seed: int, antithetic: bool = False) -> dict:
+    """``response_sim`` covariances averaged over the first K simulations, for each K in ``ks``
+    (with ``antithetic``, K counts draws in pairs ``+n*, -n*``)."""
     from fgbias.separation.model import unit_data
     from fgbias.separation.response import simulated_response_covariance
 
     ref = unit_data(dataclasses.replace(sky.observation, maps=sky.total).select(model.channels), res.geometry)[0]
     rng = np.random.default_rng(seed)
+    step = 2 if antithetic else 1
     acc, out = None, {}
-    for k in range(1, max(ks) + 1):
-        c = simulated_response_covariance(res.model, res.unit_data, res.posterior, ref, rng, 1)
+    for k in range(step, max(ks) + 1, step):
+        c = step * simulated_response_covariance(res.model, res.unit_data, res.posterior, ref, rng, step,
+                                                 antithetic=antithetic)
         acc = c if acc is None else acc + c
         if k in ks:
             out[f"K{k}"] = _covariance(res.geometry, acc / k)
@@ -81,7 +88,7 @@ def main(argv=None) -> int:
     rows = []
     if mode == "scale":
         reals, alphas, out = [int(x) for x in argv[3].split(",")], [float(a) for a in argv[4].split(",")], argv[5]
-    elif mode == "kconv":
+    elif mode in ("kconv", "kanti"):
         reals, ks, out = range(int(argv[3]), int(argv[4])), [int(k) for k in argv[5].split(",")], argv[6]
     else:
         reals, out = range(int(argv[3]), int(argv[4])), argv[5]
@@ -95,8 +102,10 @@ def main(argv=None) -> int:
             for a in alphas:
                 s = r_of(res.cmb.mean, _covariance(res.geometry, cov0 + a * (cov - cov0)), sky.mask)
                 row.update({f"{k}_{a}": v for k, v in s.items()})
-        elif mode == "kconv":
-            covs = {"own": res.handoff_covariances["response"], **k_covariances(res, sky, model, ks, 31_000 + i)}
+        elif mode in ("kconv", "kanti"):
+            anti = mode == "kanti"
+            covs = {"own": res.handoff_covariances["response"],
+                    **k_covariances(res, sky, model, ks, (41_000 if anti else 31_000) + i, antithetic=anti)}
             for tag, cov in covs.items():
                 s = r_of(res.cmb.mean, cov, sky.mask)
                 row.update({"ml_" + tag: s["ml"], "mean_" + tag: s["mean"], "sig_" + tag: s["sigma"],

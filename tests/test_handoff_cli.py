@@ -8,7 +8,7 @@ import h5py
 import pytest
 
 from fgbias.cli import main
-from fgbias.separation.handoff import DEFAULT_HANDOFF, HANDOFFS
+from fgbias.separation.handoff import DEFAULT_HANDOFF, HANDOFFS, SIM_DRAWS
 
 
 @pytest.fixture(scope="module")
@@ -30,16 +30,18 @@ def test_separation_writes_every_handoff(sepdir):
 
 
 def test_likelihood_uses_the_default_and_each_named_handoff(sepdir, tmp_path, capsys):
-    assert DEFAULT_HANDOFF == "response"
+    # per pixel the default (auto) is response
+    assert DEFAULT_HANDOFF == "auto"
     sig = {}
-    for noise in (None, "response", "marginal"):
+    for noise in (None, "auto", "response", "marginal"):
         out = tmp_path / f"like_{noise}"
         args = ["likelihood", str(sepdir), "--out", str(out)] + ([] if noise is None else ["--noise", noise])
         assert main(args) == 0
         s = json.loads((out / "r_summary.json").read_text())
-        assert s["noise"] == (noise or DEFAULT_HANDOFF) and "noise_note" not in s
+        assert s["noise"] == (noise if noise not in (None, "auto") else "response") and "noise_note" not in s
+        assert s["noise_requested"] == (noise or DEFAULT_HANDOFF)
         sig[noise] = s["sigma"]
-    assert sig[None] == sig["response"] != sig["marginal"]
+    assert sig[None] == sig["auto"] == sig["response"] != sig["marginal"]
 
 
 def test_unknown_or_missing_handoff_is_one_line(sepdir, tmp_path, capsys):
@@ -71,9 +73,21 @@ def test_reference_sky_from_the_command_line(sepdir, tmp_path, capsys):
     assert main(["separate", str(sim), "--out", str(out), "--samples", "0", "--nside-beta", "2", "--reference-sky"]) == 0
     summary = json.loads((out / "separation.json").read_text())
     assert set(summary["handoffs"]) == set(HANDOFFS)
+    assert summary["settings"]["sim_draws"] == SIM_DRAWS
     like = tmp_path / "like_sim"
     assert main(["likelihood", str(out), "--out", str(like), "--noise", "response_sim"]) == 0
-    assert json.loads((like / "r_summary.json").read_text())["noise"] == "response_sim"
+    explicit = json.loads((like / "r_summary.json").read_text())
+    assert explicit["noise"] == "response_sim"
+    # on patches with the simulated hand-off present, auto (the default) is response_sim
+    assert main(["likelihood", str(out), "--out", str(tmp_path / "like_auto")]) == 0
+    auto = json.loads((tmp_path / "like_auto" / "r_summary.json").read_text())
+    assert auto["noise"] == "response_sim" and auto["noise_requested"] == "auto" and auto["sigma"] == explicit["sigma"]
+    # a bad number of draws: one line, exit 2, nothing written
+    capsys.readouterr()
+    assert main(["separate", str(sim), "--out", str(tmp_path / "z"), "--nside-beta", "2", "--reference-sky",
+                 "--sim-draws", "3"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "sim_draws" in err[0] and not (tmp_path / "z").exists()
     # without it the hand-off is absent, and asking for it says how to get it, in one line
     capsys.readouterr()
     assert main(["likelihood", str(sepdir), "--out", str(tmp_path / "x"), "--noise", "response_sim"]) == 2

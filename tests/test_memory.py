@@ -51,3 +51,31 @@ def test_freed_arrays_stay_resident_and_the_setting_turns_it_off():
     assert kept["kept"] > 150e6
     assert kept["again"] < kept["grown"] + 20e6
     assert default["kept"] < 50e6
+
+
+_HUGE = r"""
+import json, os
+import numpy as np
+from numpy._core.multiarray import _set_madvise_hugepage
+from fgbias.memory import keep_freed_memory
+
+keep_freed_memory()
+state = _set_madvise_hugepage(True)  # returns the previous setting
+print(json.dumps({"numpy_madvise": bool(state), "env": os.environ.get("NUMPY_MADVISE_HUGEPAGE")}))
+"""
+
+
+@pytest.mark.parametrize("extra, want", [({}, False), ({"FGBIAS_HUGEPAGES": "1"}, True),
+                                         ({"NUMPY_MADVISE_HUGEPAGE": "1"}, True)])
+def test_huge_pages_off_unless_asked_for(extra, want):
+    """The policy turns numpy's huge-page requests off (first touch of a fresh n x n matrix: 1 s
+    with them on the reference VM, 0.06 s without), and passes that on to child processes; a
+    user's FGBIAS_HUGEPAGES=1 or NUMPY_MADVISE_HUGEPAGE is respected."""
+    env = {k: v for k, v in os.environ.items() if k not in ("FGBIAS_KEEP_MEMORY", "FGBIAS_HUGEPAGES",
+                                                             "NUMPY_MADVISE_HUGEPAGE")}
+    env.update(extra)
+    out = subprocess.run([sys.executable, "-c", _HUGE], capture_output=True, text=True, env=env, check=True)
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["numpy_madvise"] is want
+    if not extra:
+        assert got["env"] == "0"

@@ -104,3 +104,16 @@ def test_exact_separation_prints_nothing_off_a_terminal_and_a_bar_on_one(capsys,
     monkeypatch.setattr(sys.stderr, "isatty", lambda: True, raising=False)
     separate(obs, ModelConfig(), n_samples=0)
     assert "separation" in capsys.readouterr().err
+
+
+def test_study_bar_only_on_a_terminal(tmp_path, capsys, monkeypatch):
+    """``fgbias paper`` off a terminal prints its log lines but no task bar (issue 10, item 4)."""
+    from fgbias.cli import main
+
+    monkeypatch.delenv("FGBIAS_PROGRESS", raising=False)
+    args = ["paper", "--quick", "--cases", "1", "--r-inputs", "0", "--no-tau", "--executor", "serial"]
+    assert main([*args, "--out", str(tmp_path / "a")]) == 0
+    assert "fgbias tasks" not in capsys.readouterr().err
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True, raising=False)
+    assert main([*args, "--out", str(tmp_path / "b")]) == 0
+    assert "fgbias tasks" in capsys.readouterr().err

@@ -29,13 +29,16 @@ threshold above which freed memory at the top of the heap is returned (``M_TRIM_
 numerical code.  The cost is a resident size that stays at the process's peak (0.94 GB against
 0.93 GB for the runs above); the peak itself is what the code allocates.
 
-Transparent huge pages are left as numpy sets them (it asks the kernel for huge pages on large
-arrays).  Measured on the reference VM: the first touch of a fresh 165 MB array takes 0.85-1.15 s
-with them and 0.06 s without, but Cholesky factorizations, triangular solves and the signal
-assembly run 5-15% slower without them (medians of 5 at Nside 16, two processes each: 0.32-0.33
-against 0.30-0.32 s, 0.23-0.24 against 0.21-0.23 s, 0.13 against 0.11 s), and ``fgbias paper`` took 274 s with them off against 265 s with them on (one run each,
-the same session): a study worker pages its memory in once and then reuses it.  numpy's own
-``NUMPY_MADVISE_HUGEPAGE=0`` turns them off where the first touch dominates.
+Transparent huge pages are turned off for numpy's arrays with it (numpy asks the kernel for huge
+pages on large arrays unless told otherwise; ``FGBIAS_HUGEPAGES=1`` keeps numpy's default).  On the
+reference VM the first touch of a fresh 165 MB array takes 0.85-1.15 s with them and 0.06 s without,
+and that first touch is what a single command pays.  Measured side by side with ``fgbias bench
+--only likelihood`` (issue 10, one session, huge pages on / off): signal geometry 3.99 / 1.07 s,
+r likelihood first call 4.83 / 2.55 s, again 2.83 / 2.48 s, tau 3.21 / 3.12 s, again 2.71 / 2.89 s,
+dense r 14.5 / 10.6 s.  An earlier session had measured factorizations 5-15% slower without them
+(medians of 5 at Nside 16, 0.32-0.33 against 0.30-0.32 s) and ``fgbias paper`` 274 against 265 s
+(one run each); the study's side-by-side of this session is in the issue note and docs/choices.md.
+``NUMPY_MADVISE_HUGEPAGE`` set in the environment is respected as it is.
 
 It is applied by the command line (:func:`fgbias.cli.main`) and by every study task (each
 executor's worker), not on import: a library should not change its host's allocator.  API users
@@ -49,7 +52,7 @@ import ctypes
 import ctypes.util
 import os
 
-__all__ = ["ENV", "keep_freed_memory"]
+__all__ = ["ENV", "HUGEPAGES_ENV", "keep_freed_memory"]
 
 #: ``FGBIAS_KEEP_MEMORY=0`` keeps glibc's defaults.
 ENV = "FGBIAS_KEEP_MEMORY"
@@ -60,6 +63,28 @@ _M_MMAP_MAX = -4
 TRIM_THRESHOLD_BYTES = 2**31 - 1
 
 _applied: bool | None = None
+
+
+#: ``FGBIAS_HUGEPAGES=1`` leaves numpy's transparent-huge-page requests on.
+HUGEPAGES_ENV = "FGBIAS_HUGEPAGES"
+
+
+def _no_huge_pages() -> None:
+    """Stop numpy asking for transparent huge pages, here and in child processes (module docstring).
+
+    Not where the user chose: ``NUMPY_MADVISE_HUGEPAGE`` set, or ``FGBIAS_HUGEPAGES=1``.
+    """
+    if "NUMPY_MADVISE_HUGEPAGE" in os.environ or os.environ.get(HUGEPAGES_ENV, "").strip() == "1":
+        return
+    os.environ["NUMPY_MADVISE_HUGEPAGE"] = "0"  # the study's worker processes read it at import
+    try:
+        from numpy._core.multiarray import _set_madvise_hugepage
+    except ImportError:  # pragma: no cover - numpy < 2 keeps it elsewhere; older ones lack it
+        try:
+            from numpy.core.multiarray import _set_madvise_hugepage
+        except ImportError:
+            return
+    _set_madvise_hugepage(False)
 
 
 def keep_freed_memory() -> bool:
@@ -73,6 +98,7 @@ def keep_freed_memory() -> bool:
     _applied = False
     if os.environ.get(ENV, "").strip() == "0":
         return False
+    _no_huge_pages()
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
         mallopt = libc.mallopt

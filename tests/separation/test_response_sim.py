@@ -59,8 +59,8 @@ def test_simulated_response_is_calibrated_where_the_data_response_leans_to_the_n
     """Test 1 (the matched model) at Nside 8, indices at Nside_beta 2, r = 0.1, 12 realizations.
 
     Measured (seed 2012, realizations 0-11): chi^2/n 0.985 +- 0.011 with ``response`` and
-    0.993 +- 0.011 with ``response_sim``; paired difference +0.0086 +- 0.0023 (10 of 12 maps
-    higher).  At Nside 16 (20 maps, N from one independent noise realization): 0.985 and 0.999, ML r up 0.43 sigma.
+    0.992 +- 0.011 with ``response_sim`` (one antithetic pair per map); paired difference
+    +0.0070 +- 0.0022 (with four independent draws: 0.993, +0.0086 +- 0.0023).  At Nside 16 (20 maps, N from one independent noise realization): 0.985 and 0.999, ML r up 0.43 sigma.
     """
     case = get_case("1")
     model = case.model.model_copy(update={"nside_beta": 2})
@@ -98,3 +98,77 @@ def test_study_separation_task_simulates_about_the_simulators_sky(tmp_path):
     params = {"model": model.model_dump(mode="json"), "sampler": "exact", "samples": 0, "seed": 1}
     separate_task({**params, "reference_sky": True}, {"sim": tmp_path / "s"}, tmp_path / "w")
     assert (tmp_path / "w" / "separation" / "cmb_cov_response_sim.h5").is_file()
+
+
+def test_antithetic_pairs_are_the_mean_of_plus_and_minus_draws():
+    """``response_sim`` draws its noise in pairs ``+n*, -n*`` (the odd part of N(sky + n) cancels):
+    one pair equals the mean of the two responses computed by hand from the same draw."""
+    from fgbias.separation.exact import UnitData, run_exact
+    from fgbias.separation.model import unit_data
+    from fgbias.separation.response import response_covariance, simulated_response_covariance
+
+    case = get_case("1")
+    sky = simulate(case, r=0.1, seed=2012, nside=4)
+    model = case.model.model_copy(update={"nside_beta": 2})
+    res = separate(sky.observation, model, n_samples=0)
+    import dataclasses
+
+    ref = unit_data(dataclasses.replace(sky.observation, maps=sky.total).select(model.channels), res.geometry)[0]
+    pair = simulated_response_covariance(res.model, res.unit_data, res.posterior, ref, np.random.default_rng(7), 2,
+                                         antithetic=True)
+    w = np.swapaxes(res.unit_data.wT, 1, 2)
+    n = np.random.default_rng(7).standard_normal(ref.shape) / np.sqrt(w)
+    by_hand = []
+    for sign in (1.0, -1.0):
+        d = UnitData.build(ref + sign * n, w)
+        by_hand.append(response_covariance(res.model, d, run_exact(res.model, d, res.posterior.settings))[1])
+    np.testing.assert_allclose(pair, 0.5 * (by_hand[0] + by_hand[1]), rtol=1e-12, atol=1e-14 * np.abs(pair).max())
+    # the two halves differ (the odd part is not zero), so the pair is not one draw twice
+    assert not np.allclose(by_hand[0], by_hand[1])
+    with pytest.raises(ValueError, match="even"):
+        simulated_response_covariance(res.model, res.unit_data, res.posterior, ref, np.random.default_rng(7), 3,
+                                      antithetic=True)
+
+
+def test_sim_draws_is_checked_first_and_recorded():
+    from fgbias.errors import ConfigError
+    from fgbias.separation.handoff import SIM_DRAWS, check_sim_draws
+
+    case = get_case("1")
+    sky = simulate(case, r=0.1, seed=2012, nside=4)
+    model = case.model.model_copy(update={"nside_beta": 2})
+    for bad in (0, 1, 3, 2.5, "4", None):
+        with pytest.raises(ConfigError, match="sim_draws"):
+            check_sim_draws(bad)
+    with pytest.raises(ConfigError, match="sim_draws"):
+        separate(sky.observation, model, n_samples=0, reference_sky=sky.total, sim_draws=5)
+    res = separate(sky.observation, model, n_samples=0, reference_sky=sky.total, sim_draws=4)
+    assert res.settings["sim_draws"] == 4 and SIM_DRAWS == 2
+    assert separate(sky.observation, model, n_samples=0).settings["sim_draws"] is None
+
+
+def test_auto_is_response_sim_on_patches_and_response_per_pixel():
+    from fgbias.errors import ConfigError
+    from fgbias.separation.handoff import AUTO, DEFAULT_HANDOFF, HANDOFFS, resolve_handoff
+    from fgbias.study.paper import StudyConfig, build_tasks, cell_handoffs
+
+    assert DEFAULT_HANDOFF == AUTO
+    assert resolve_handoff(AUTO, True, HANDOFFS) == "response_sim"
+    assert resolve_handoff(AUTO, True, {"response", "marginal"}) == "response"  # no simulated one: what there is
+    assert resolve_handoff(AUTO, False, HANDOFFS) == "response"
+    assert resolve_handoff("marginal", True, HANDOFFS) == "marginal"
+    with pytest.raises(ConfigError, match="auto"):
+        resolve_handoff("bogus", True, HANDOFFS)
+    # the study: only the cells with indices on patches simulate about the sky (the others' keys
+    # are those of a study that never asked for response_sim)
+    cfg = StudyConfig(cases=("2", "F4"), realizations=1)
+    assert cell_handoffs(cfg, get_case("F4")) == {"auto": "response_sim"}
+    assert cell_handoffs(cfg, get_case("2")) == {"auto": "response"}
+    _, cells = build_tasks(cfg)
+    for cell in cells:
+        patched = cell.case == "F4"
+        assert cell.separate.params.get("reference_sky", False) is patched
+        assert cell.like_r.params["noise"] == ("response_sim" if patched else "response")
+        assert cell.like_tau.params["noise"] == cell.like_r.params["noise"]
+    plain = StudyConfig(cases=("2", "F4"), realizations=1, noise=("response",))
+    assert all("reference_sky" not in c.separate.params for c in build_tasks(plain)[1])

@@ -67,7 +67,7 @@ def test_marginal_fails_the_same_checks(ensemble):
 
 def test_ensemble_table_and_defaults(ensemble):
     rows = ensemble["rows"]
-    assert StudyConfig().noise == ("response",)
+    assert StudyConfig().noise == ("auto",)
     r1 = [r for r in rows if r["r_input"] == 0.1][0]
     assert r1["noise"] == "response"
     assert set(r1["by_noise"]) == {"response", "marginal"}

@@ -1,7 +1,8 @@
 """``fgbias likelihood SEPDIR --param r|tau|r,tau --out DIR``: the pixel likelihood of a separation.
 
 Reads ``SEPDIR/cmb_mean.fits`` (Q/U, uK_CMB), the covariance of the chosen hand-off
-(``--noise``: ``SEPDIR/cmb_cov_response.h5`` by default, ``SEPDIR/cmb_cov.h5`` for ``marginal``;
+(``--noise``: by default ``auto``, ``SEPDIR/cmb_cov_response_sim.h5`` where the indices are on
+patches and the separation has it, else ``SEPDIR/cmb_cov_response.h5``; ``SEPDIR/cmb_cov.h5`` for ``marginal``;
 uK_CMB^2, with its block structure; see :mod:`fgbias.separation.handoff`) and ``SEPDIR/mask.fits`` (1 = keep; or ``--mask FILE``), and writes, atomically
 (the folder appears complete or not at all):
 
@@ -60,17 +61,30 @@ def _read_inputs(sepdir: Path, mask_path: Path | None, noise: str = "marginal"):
 def _choose_noise(sepdir: Path, noise: str | None, default: str) -> tuple[str, str | None]:
     """The hand-off to use, and a note when the default's covariance is absent.
 
-    Without ``--noise`` the default hand-off is used where the folder has its covariance; a
-    folder with only ``cmb_cov.h5`` (written by another code, or by an fgbias older than the
-    hand-offs) is read as it is, and the note says so (it is printed and kept in the summary).
+    ``auto`` (:func:`fgbias.separation.handoff.resolve_handoff`) is resolved from the folder:
+    patches if its ``separation.json`` says ``nside_beta < nside``, and the hand-offs whose
+    covariance files it holds.  Without ``--noise`` the default is used where the folder has its
+    covariance; a folder with only ``cmb_cov.h5`` (written by another code, or by an fgbias older
+    than the hand-offs) is read as it is, and the note says so (printed and kept in the summary).
     """
     from fgbias.products import covariance_filename
+    from fgbias.separation.handoff import HANDOFFS, resolve_handoff
 
-    if noise is not None:
-        return noise, None
-    if (sepdir / covariance_filename(default)).is_file() or not (sepdir / covariance_filename("marginal")).is_file():
-        return default, None
-    return "marginal", (f"{sepdir} has no {covariance_filename(default)}: its {covariance_filename('marginal')} "
+    patches = False
+    meta = sepdir / "separation.json"
+    if meta.is_file():
+        import json
+
+        try:
+            geom = json.loads(meta.read_text()).get("geometry", {})
+            patches = geom.get("nside_beta") is not None and int(geom["nside_beta"]) < int(geom["nside"])
+        except (ValueError, TypeError, AttributeError, KeyError):
+            patches = False
+    available = {h for h in HANDOFFS if (sepdir / covariance_filename(h)).is_file()}
+    chosen = resolve_handoff(default if noise is None else noise, patches, available)
+    if noise is not None or chosen in available or "marginal" not in available:
+        return chosen, None
+    return "marginal", (f"{sepdir} has no {covariance_filename(chosen)}: its {covariance_filename('marginal')} "
                         f"is used as N (as --noise marginal)")
 
 
@@ -114,7 +128,7 @@ def run_likelihood(
     (:mod:`fgbias.likelihood.lowrank`), the reference they are tested against.
     """
     from fgbias.atomic import atomic_directory, check_output
-    from fgbias.separation.handoff import DEFAULT_HANDOFF, get_handoff
+    from fgbias.separation.handoff import DEFAULT_HANDOFF, check_handoff_name, get_handoff
     from fgbias.io import provenance, write_json
     from fgbias.likelihood.pixlike import PixelLikelihood, default_r_grid
     from fgbias.likelihood.plot import plot_curve, plot_surface
@@ -129,6 +143,7 @@ def run_likelihood(
     if int(points) < 3:
         raise ConfigError(f"--points must be at least 3, got {points}")
     r_grid = None if r_max is None else default_r_grid(r_max, points)
+    requested = DEFAULT_HANDOFF if noise is None else check_handoff_name(noise)
     noise, fallback = _choose_noise(Path(sepdir), noise, DEFAULT_HANDOFF)
     get_handoff(noise)
     # the output folder before any reading: --out SEPDIR --overwrite must not destroy the input
@@ -165,6 +180,7 @@ def run_likelihood(
         cols, header = [rr.ravel(), tt.ravel(), surf.lnl.ravel(), post.ravel()], ["r", "tau", "lnL", "posterior"]
         comment = "2-D (r, tau) likelihood; lnL natural log; posterior density per unit r per unit tau (flat prior, r >= 0)"
     summary["noise"] = noise
+    summary["noise_requested"] = requested
     if fallback:
         summary["noise_note"] = fallback
     summary["inputs"] = inputs
@@ -192,9 +208,12 @@ def likelihood_cmd(
     regularization: Annotated[float, typer.Option("--regularization", help="white noise (uK_CMB^2) added to the covariance diagonal, only if S + N is singular")] = 0.0,
     mask: Annotated[Optional[Path], typer.Option("--mask", help="mask FITS (1 = keep) instead of SEPDIR/mask.fits")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="replace an existing output folder")] = False,
-    noise: Annotated[Optional[str], typer.Option("--noise", help="hand-off: which covariance of the CMB map is N: response "
-                                                                 "(the default: frequentist error of the posterior-mean map) "
-                                                                 "or marginal (the posterior covariance, the paper's recipe)",
+    noise: Annotated[Optional[str], typer.Option("--noise", help="hand-off: which covariance of the CMB map is N: auto "
+                                                                 "(the default: response_sim on patches where the separation "
+                                                                 "has it, else response), response (frequentist error of "
+                                                                 "the posterior-mean map), response_sim (the same, simulated "
+                                                                 "about the known sky) or marginal (the posterior covariance, "
+                                                                 "the paper's recipe)",
                                                  show_default=False)] = None,
     exact_dense: Annotated[bool, typer.Option("--exact-dense", help="dense exact forms (the reference; slow) instead of the low-rank ones")] = False,
 ) -> None:

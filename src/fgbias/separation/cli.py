@@ -112,6 +112,8 @@ def separate_cmd(
     overwrite: Annotated[bool, typer.Option("--overwrite", help="replace an existing output folder that fgbias wrote")] = False,
     reference_sky: Annotated[bool, typer.Option("--reference-sky", help="SOURCE is a simulation folder: also the "
                                                 "hand-off simulated about its noiseless sky (response_sim)")] = False,
+    sim_draws: Annotated[Optional[int], typer.Option("--sim-draws", help="simulations of response_sim (even: antithetic "
+                                                     "pairs; default fgbias.separation.handoff.SIM_DRAWS)")] = None,
 ) -> None:
     """Bayesian parametric component separation: CMB mean map and covariance, spectral indices."""
     from fgbias.atomic import atomic_directory, check_output
@@ -120,8 +122,11 @@ def separate_cmd(
     from fgbias.separation.pipeline import separate
     from fgbias.separation.result import write_separation
 
+    from fgbias.separation.handoff import SIM_DRAWS, check_sim_draws
+
     # the output folder first: a bad --out must not cost a separation
     check_output(out, overwrite, inputs=(source,))
+    sim_draws = check_sim_draws(SIM_DRAWS if sim_draws is None else sim_draws)
     model, origin = resolve_model(source, case, nside_beta, qu_common, amplitude_prior)
     obs = read_observation(source, full_sky=full_sky)
     ref = None
@@ -130,7 +135,7 @@ def separate_cmd(
 
         ref = read_noiseless_sky(source, obs.names, obs.nside)
     result = separate(obs, model, sampler=sampler, n_samples=samples, seed=seed, n_chains=chains,
-                      burn_in=burn_in, progress=progress, reference_sky=ref)
+                      burn_in=burn_in, progress=progress, reference_sky=ref, sim_draws=sim_draws)
     check_fit(result, source)
     extra = {"source": str(source), "model_from": origin, "resolved_model": model.model_dump(mode="json"),
              "full_sky": obs.mask is None, "provenance": provenance()}

@@ -21,8 +21,9 @@ registered hand-off and writes each as its own covariance file
     where the study measures it: in the bias.
 
 ``response_sim``
-    The same first-order covariance averaged over :data:`SIM_DRAWS` simulations ``sky + n*`` of
-    a known noise-free sky (``separate(..., reference_sky=...)``): in a simulation study the
+    The same first-order covariance averaged over ``K`` simulations ``sky + n*`` of a known
+    noise-free sky (``separate(..., reference_sky=..., sim_draws=K)``, default
+    :data:`SIM_DRAWS`), drawn in antithetic pairs ``+n*, -n*``: in a simulation study the
     simulator's sky.  Computed only when a reference sky is given.  On patches the ``response``
     at the data leans towards the map's own noise and biases r low (issue 9; ``docs/patches.md``
     section 5); this one does not.  Per pixel its random error is large (each pixel's response
@@ -31,9 +32,16 @@ registered hand-off and writes each as its own covariance file
     maps of test 1 per pixel, chi^2/n is 0.978 with ``response`` and 1.007 +- 0.013 with
     ``response_sim``.
 
+``auto`` (default)
+    Not a covariance of its own but the choice between the two above, made per separation
+    (:func:`resolve_handoff`): ``response_sim`` where the indices are on patches and the
+    separation has it (it was given the noise-free sky: every cell of ``fgbias paper``), else
+    ``response``.  What was used is recorded beside the name asked for.
+
 Choice of default: by the ensembles of ``docs/handoff.md`` (tests 1 and 2, r = 0 and 0.1,
-20+ realizations): ``response`` returns the input r within the acceptance of issue 8, ``marginal``
-does not.
+20+ realizations): per pixel ``response`` returns the input r within the acceptance of issue 8,
+``marginal`` does not; on patches ``response`` biases r low by 0.3-0.5 sigma and
+``response_sim`` does not (``docs/patches.md`` section 5).
 """
 
 from __future__ import annotations
@@ -43,8 +51,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Handoff", "HandoffContext", "HANDOFFS", "DEFAULT_HANDOFF", "SIM_DRAWS", "register", "get_handoff",
-           "handoff_names"]
+__all__ = ["AUTO", "Handoff", "HandoffContext", "HANDOFFS", "DEFAULT_HANDOFF", "SIM_DRAWS", "check_handoff_name",
+           "check_sim_draws", "register", "get_handoff", "handoff_names", "resolve_handoff"]
 
 
 @dataclass(frozen=True)
@@ -92,17 +100,35 @@ class HandoffContext:
 
     rng: np.random.Generator
     reference_sky: np.ndarray | None = None
+    sim_draws: int = 2
 
 
 HANDOFFS: dict[str, Handoff] = {}
+#: The policy name: ``response_sim`` on patches where the separation has it, ``response`` else.
+AUTO = "auto"
 #: The hand-off ``fgbias likelihood`` and ``fgbias paper`` use unless told otherwise.
-DEFAULT_HANDOFF = "response"
-#: Simulations averaged by ``response_sim``: each costs one exact separation.  Its covariance is
-#: a mean of K first-order covariances whose random error biases r high, by an amount that falls
-#: as 1/K.  Measured (scripts/patch_noise_correlation.py kconv, 5 maps each): for the matched model
-#: (test 1, Nside_beta 2) K = 4 is within 0.05 sigma of K = 16; where a wrong prior holds the
-#: indices off the truth (F4) it is 0.28 +- 0.11 sigma above it, so use more there.
-SIM_DRAWS = 4
+DEFAULT_HANDOFF = AUTO
+#: Simulations averaged by ``response_sim`` (``separate(..., sim_draws=)``), in antithetic pairs:
+#: each costs one exact separation.  The mean of K first-order covariances has a random error
+#: that biases r high; a pair ``+n*, -n*`` cancels its part odd in the noise exactly.  Measured
+#: (scripts/patch_noise_correlation.py kconv / kanti, the same maps): with independent draws K = 4
+#: was 0.28 +- 0.11 sigma above K = 16 on F4 (a wrong prior holds the indices off the truth) and
+#: single draws scattered by up to 0.6 sigma on test 1; one antithetic pair is within the
+#: scatter of four pairs (docs/patches.md section 5, docs/results/response_sim_antithetic.json).
+SIM_DRAWS = 2
+
+
+def check_sim_draws(k) -> int:
+    """``k`` as the number of ``response_sim`` draws: an even integer >= 2 (ConfigError otherwise)."""
+    from fgbias.errors import ConfigError
+
+    try:
+        ok = int(k) == k and int(k) >= 2 and int(k) % 2 == 0
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ConfigError(f"sim_draws must be an even integer >= 2 (antithetic pairs), got {k!r}")
+    return int(k)
 
 
 def register(h: Handoff) -> Handoff:
@@ -122,8 +148,36 @@ def get_handoff(name: str) -> Handoff:
     from fgbias.errors import ConfigError
 
     if name not in HANDOFFS:
-        raise ConfigError(f"unknown hand-off (--noise) {name!r}: choose {', '.join(HANDOFFS)}")
+        raise ConfigError(f"unknown hand-off (--noise) {name!r}: choose {', '.join((*HANDOFFS, AUTO))}")
     return HANDOFFS[name]
+
+
+def check_handoff_name(name: str) -> str:
+    """``name`` if it is a registered hand-off or :data:`AUTO`; a ConfigError otherwise."""
+    if name != AUTO:
+        get_handoff(name)
+    return name
+
+
+def resolve_handoff(name: str, patches: bool, available) -> str:
+    """The hand-off ``name`` stands for in one separation.
+
+    Parameters
+    ----------
+    name : str
+        A registered hand-off (returned as it is) or :data:`AUTO`.
+    patches : bool
+        Whether the separation's indices are on patches (``Nside_beta < Nside``).
+    available : container of str
+        The hand-offs the separation has (or will have) covariances for.
+
+    ``auto`` is ``response_sim`` on patches where it is available, else ``response``: on patches
+    the response at the data biases r low (docs/patches.md section 5); per pixel ``response`` is
+    the validated hand-off and ``response_sim``'s random error is large (issue 8, issue 9).
+    """
+    if name != AUTO:
+        return check_handoff_name(name)
+    return "response_sim" if patches and "response_sim" in available else "response"
 
 
 def _marginal(sm, data, post, ctx: HandoffContext) -> np.ndarray:
@@ -139,13 +193,13 @@ def _response(sm, data, post, ctx: HandoffContext) -> np.ndarray:
 def _response_sim(sm, data, post, ctx: HandoffContext) -> np.ndarray:
     from fgbias.separation.response import simulated_response_covariance
 
-    return simulated_response_covariance(sm, data, post, ctx.reference_sky, ctx.rng, SIM_DRAWS)
+    return simulated_response_covariance(sm, data, post, ctx.reference_sky, ctx.rng, ctx.sim_draws, antithetic=True)
 
 
 register(Handoff("marginal", "index-marginalized posterior covariance of the CMB (the paper's recipe)", _marginal,
                  needs_exact=False))
 register(Handoff("response", "linear-response (frequentist) covariance of the posterior-mean CMB map, "
                              "J W^-1 J^T with J = Cov_post(a_cmb, A a) W", _response))
-register(Handoff("response_sim", f"linear-response covariance averaged over {SIM_DRAWS} simulations of the known "
-                                 "noise-free sky (not of the data: on patches the response at the data leans "
-                                 "towards the map's own noise)", _response_sim, needs_reference_sky=True))
+register(Handoff("response_sim", "linear-response covariance averaged over simulations (antithetic pairs) of the "
+                                 "known noise-free sky, not of the data: on patches the response at the data leans "
+                                 "towards the map's own noise", _response_sim, needs_reference_sky=True))

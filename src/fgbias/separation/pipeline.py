@@ -24,7 +24,7 @@ from fgbias.products import CMBCovariance, CMBProduct
 from fgbias.seeds import stream
 from fgbias.separation import exact as E
 from fgbias.separation import gibbs as Gb
-from fgbias.separation.handoff import HANDOFFS, HandoffContext
+from fgbias.separation.handoff import HANDOFFS, SIM_DRAWS, HandoffContext, check_sim_draws
 from fgbias.separation.model import MAX_EXACT_DIM, Geometry, SeparationModel, build_model, make_geometry, unit_data
 from fgbias.separation.result import Samples, SeparationResult
 
@@ -128,7 +128,8 @@ def near_bound(sm: SeparationModel, geom: Geometry, beta_mean: np.ndarray) -> di
 
 def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_samples: int = 1000, seed: int = 0,
              n_chains: int = 4, burn_in: int | None = None, progress: bool = False,
-             grid: E.GridSettings | None = None, reference_sky: np.ndarray | None = None) -> SeparationResult:
+             grid: E.GridSettings | None = None, reference_sky: np.ndarray | None = None,
+             sim_draws: int = SIM_DRAWS) -> SeparationResult:
     """Bayesian parametric component separation of ``obs`` with ``model``.
 
     Parameters
@@ -154,6 +155,8 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
         The noise-free sky of ``obs`` (Q/U per channel, uK_CMB like ``obs.maps``): the
         simulator's sky in a simulation study.  Given, the hand-offs that simulate the map's
         noise about it (``response_sim``) are computed too; otherwise they are skipped.
+    sim_draws : int
+        Simulations of ``response_sim`` (even: antithetic pairs; each one exact separation).
 
     Returns
     -------
@@ -165,6 +168,7 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
         (ConfigError / MapError) for bad input, with a one-line message naming the value.
     """
     _check_args(sampler, n_samples, n_chains, burn_in, seed)
+    sim_draws = check_sim_draws(sim_draws)
     if reference_sky is not None:
         reference_sky = np.asarray(reference_sky, dtype=np.float64)
         if reference_sky.shape != np.shape(obs.maps) or not np.all(np.isfinite(reference_sky)):
@@ -190,7 +194,8 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
         timings["index_prior_s"] = learned["wall_s"]
     grid_info: dict = {"free_parameters_per_unit": sm.n_dim}
     settings = {"sampler": sampler, "n_samples": int(n_samples), "seed": int(seed),
-                "reference_sky": reference_sky is not None}
+                "reference_sky": reference_sky is not None,
+                "sim_draws": sim_draws if reference_sky is not None else None}
     post = None
     if sampler == "exact" or sm.n_dim <= MAX_EXACT_DIM:
         t0 = time.perf_counter()
@@ -270,7 +275,7 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
         if (post is None and h.needs_exact) or (ref_units is None and h.needs_reference_sky):
             diagnostics.setdefault("handoffs_skipped", []).append(name)
             continue
-        ctx = HandoffContext(stream(seed, "handoff", 0, name), ref_units)
+        ctx = HandoffContext(stream(seed, "handoff", 0, name), ref_units, sim_draws)
         handoff_cov[name] = _covariance(geom, h.compute(sm, data, post, ctx))
     timings["handoffs_s"] = time.perf_counter() - t0
     diagnostics.update(near_bound(sm, geom, beta_mean))

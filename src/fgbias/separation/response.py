@@ -84,40 +84,61 @@ def _mix(cols: list[np.ndarray], amps: list[np.ndarray]) -> np.ndarray:
 def _unit_response(sm: SeparationModel, data, lo: np.ndarray, hi: np.ndarray, n: int):
     """Posterior mean (U, P), response covariance (U, P, P), posterior-mean model sky (U, P, C)
     and the covariance's fixed-index part (U, P; the diagonal ``E_beta[h] W E_beta[h]``) of one
-    batch of units on their grids."""
+    batch of units on their grids.
+
+    The node sums are batched matrix products over the flattened grid (one per unit), not
+    three-operand einsums: ``K = (p dc)^T ds`` and ``E_beta[h] = sum_k (p x_k)^T A_k`` (the
+    latter without forming ``h`` per node).  The same sums (to 1e-13): 1.9x faster on F4's
+    patches, 3.4x on test 1 at Nside_beta 2, 1.1x per pixel (``scripts/response_speed.py``, one
+    thread, the old einsum form beside it).
+    """
     u, dim = lo.shape
     from fgbias.separation.exact import conditional_on_nodes
 
     shape = (u,) + (n,) * dim
     cols, cond, _, lnp = conditional_on_nodes(sm, data, lo, hi, n)
     p, _ = G.normalized_weights(lnp, G.log_trapezoid_weights(lo, hi, n))  # (U, Gn)
+    gn = p.shape[1]
     ok = p > 0
+    some_bad = not bool(ok.all())
     k = cond.k
     p_el = data.n_elem
     # conditional means of all amplitudes and the model sky they make, per node
     a_hat = [np.broadcast_to(a, shape + (p_el,)) for a in cond.mean()]
-    s_hat = _mix(cols, a_hat).reshape(u, p.shape[1], p_el, -1)  # (U, Gn, P, C)
-    cmb = a_hat[-1].reshape(u, p.shape[1], p_el)
+    s_hat = _mix(cols, a_hat).reshape(u, gn, p_el, -1)  # (U, Gn, P, C), a view of a (P, C, U, Gn) array
+    n_c = s_hat.shape[-1]
+    # node-major (P C, U, Gn) layout of s_hat: each unit's (P C, Gn) block is a strided matrix
+    s_pc = np.moveaxis(s_hat, (2, 3), (0, 1)).reshape(p_el * n_c, u, gn)
+    cmb = a_hat[-1].reshape(u, gn, p_el)
     # x = M^-1 e_cmb: forward solve of e_cmb gives (0, .., 0, 1/L_KK), then the backward solve
     zero = np.zeros_like(cond.inv_diag[-1])
     x = linalg.backward(cond.L, cond.inv_diag, [zero] * (k - 1) + [cond.inv_diag[-1]])
     pw = cond.pw
-    h = _mix(cols, [np.broadcast_to(xi, shape + (pw,)) for xi in x]).reshape(u, p.shape[1], pw, -1)  # (U, Gn, Pw, C)
     # nodes of zero weight may hold NaN (a failed factorization): drop them before the sums
-    s_hat = np.where(ok[..., None, None], s_hat, 0.0)
+    if some_bad:
+        s_pc = np.where(ok[None], s_pc, 0.0)
     cmb = np.where(ok[..., None], cmb, 0.0)
-    h = np.where(ok[..., None, None], h, 0.0)
-    mean = np.einsum("ug,ugp->up", p, cmb)
-    s_bar = np.einsum("ug,ugpc->upc", p, s_hat)
-    dc = cmb - mean[:, None, :]
-    ds = s_hat - s_bar[:, None]
-    # K[u, e, f, c] = Cov_beta(a_hat_e, s_hat_fc) + delta_ef E_beta[h_ec]
-    kk = np.einsum("ug,uge,ugfc->uefc", p, dc, ds)
-    h_mean = np.broadcast_to(np.einsum("ug,ugpc->upc", p, h), (u, p_el, kk.shape[-1]))
+    pu = p[:, None, :]  # (U, 1, Gn)
+    mean = np.matmul(pu, cmb)[:, 0]  # (U, P)
+    s_bar = np.matmul(np.swapaxes(s_pc, 0, 1), p[:, :, None])[..., 0].reshape(u, p_el, n_c)  # (U, P, C)
+    pdc = p[..., None] * (cmb - mean[:, None, :])  # (U, Gn, P)
+    # K[u, e, f, c] = Cov_beta(a_hat_e, s_hat_fc) + delta_ef E_beta[h_ec]; sum_g p dc = 0, so the
+    # centring of s_hat is the rank-one term below (round-off), not a pass over s_hat
+    kk = np.matmul(np.swapaxes(s_pc, 0, 1), pdc)  # (U, P C, P)
+    kk -= s_bar.reshape(u, p_el * n_c, 1) * pdc.sum(axis=1)[:, None, :]
+    kk = np.ascontiguousarray(np.moveaxis(kk.reshape(u, p_el, n_c, p_el), 3, 1))  # (U, e, f, c)
+    h_mean = np.zeros((u, pw, n_c))
+    for xi, col in zip(x, cols):
+        px = np.broadcast_to(xi, shape + (pw,)).reshape(u, gn, pw) * p[..., None]
+        if some_bad:
+            px = np.where(ok[..., None], px, 0.0)
+        h_mean += np.matmul(np.swapaxes(px, 1, 2), np.broadcast_to(col, shape + (n_c,)).reshape(-1, gn, n_c))
+    h_mean = np.broadcast_to(h_mean, (u, p_el, n_c))
     idx = np.arange(p_el)
     kk[:, idx, idx, :] += h_mean
-    w = np.broadcast_to(np.swapaxes(data.wT, 1, 2), (u, p_el, kk.shape[-1]))  # (U, P, C)
-    cov = np.einsum("uefc,ufc,ugfc->ueg", kk, w, kk)
+    w = np.broadcast_to(np.swapaxes(data.wT, 1, 2), (u, p_el, n_c))  # (U, P, C)
+    kw = (kk * w[:, None]).reshape(u, p_el, p_el * n_c)
+    cov = np.matmul(kw, np.swapaxes(kk.reshape(u, p_el, p_el * n_c), 1, 2))
     fixed = np.einsum("uec,uec,uec->ue", h_mean, w, h_mean)
     return mean, cov, s_bar, fixed
 
@@ -181,7 +202,7 @@ def response_parts(sm: SeparationModel, data, post, target: int = 4_000_000) -> 
 
 
 def simulated_response_covariance(sm: SeparationModel, data, post, sky: np.ndarray, rng: np.random.Generator,
-                                  draws: int, target: int = 4_000_000) -> np.ndarray:
+                                  draws: int, target: int = 4_000_000, antithetic: bool = False) -> np.ndarray:
     """The response covariance averaged over simulations of a known noise-free sky.
 
     ``N = (1/K) sum_k J(d*_k) W^-1 J(d*_k)^T`` with ``d*_k = sky + n*_k``, ``n*_k ~ N(0, W^-1)``
@@ -208,7 +229,12 @@ def simulated_response_covariance(sm: SeparationModel, data, post, sky: np.ndarr
         The noise-free sky per unit, element and channel, uK_RJ (the layout of the unit data).
     rng : numpy.random.Generator
     draws : int
-        Simulations ``K`` (at least 1).
+        Simulations ``K`` (at least 1; even with ``antithetic``).
+    antithetic : bool
+        Draw the noise in pairs ``+n*, -n*``.  ``J(sky + n) W^-1 J(sky + n)^T`` is a smooth
+        function of ``n``; its random error is led by the part odd in ``n``, which a pair cancels
+        exactly, so a pair's mean scatters less about the expectation than two independent
+        draws do (the expectation is the same: ``n*`` and ``-n*`` have one distribution).
 
     Returns
     -------
@@ -217,14 +243,18 @@ def simulated_response_covariance(sm: SeparationModel, data, post, sky: np.ndarr
     """
     from fgbias.separation.exact import UnitData, run_exact
 
-    if int(draws) < 1:
-        raise ValueError(f"draws must be at least 1, got {draws}")
+    draws = int(draws)
+    if draws < 1 or (antithetic and draws % 2):
+        raise ValueError(f"draws must be at least 1{' and even (antithetic pairs)' if antithetic else ''}, got {draws}")
     w = np.swapaxes(data.wT, 1, 2)  # (U, Pw, C), 1/uK_RJ^2
     sigma = 1.0 / np.sqrt(w)
     acc = None
-    for _ in range(int(draws)):
-        data_k = UnitData.build(sky + sigma * rng.standard_normal(sky.shape), w)
+    noise = None
+    for k in range(draws):
+        # antithetic: the odd-numbered draw reuses the previous noise with its sign flipped
+        noise = -noise if antithetic and k % 2 else sigma * rng.standard_normal(sky.shape)
+        data_k = UnitData.build(sky + noise, w)
         post_k = run_exact(sm, data_k, post.settings)
         cov = response_covariance(sm, data_k, post_k, target)[1]
         acc = cov if acc is None else acc + cov
-    return acc / int(draws)
+    return acc / draws

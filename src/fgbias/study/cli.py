@@ -24,7 +24,8 @@ def paper_cmd(
     scheduler: Annotated[Optional[str], typer.Option("--scheduler", help="Dask scheduler address tcp://HOST:PORT")] = None,
     no_progress: Annotated[bool, typer.Option("--no-progress", help="no progress bar")] = False,
     noise: Annotated[Optional[str], typer.Option("--noise", help="hand-offs, comma-separated: the first gives the table "
-                                                                 "(default response); others (e.g. marginal) are computed "
+                                                                 "(default auto: response_sim where the indices are on "
+                                                                 "patches, response per pixel); others (e.g. marginal) are computed "
                                                                  "side by side", show_default=False)] = None,
     no_tau: Annotated[bool, typer.Option("--no-tau", help="skip the tau likelihood (r-only ensembles)")] = False,
     r_inputs: Annotated[Optional[str], typer.Option("--r-inputs", help="comma-separated input r of the skies (default 0,0.1)",
@@ -61,7 +62,11 @@ def paper_cmd(
         handler.setFormatter(logging.Formatter("%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S"))
         log.addHandler(handler)
     log.setLevel(logging.INFO)
-    res = run_paper(out, cfg, executor=executor, workers=workers, scheduler=scheduler, progress=not no_progress)
+    from fgbias.progress import show_progress
+
+    # the bar only on a terminal (and not with FGBIAS_PROGRESS=0), as the other stages' bars
+    res = run_paper(out, cfg, executor=executor, workers=workers, scheduler=scheduler,
+                    progress=not no_progress and show_progress())
     t = res["timings"]
     typer.echo(f"wrote {out}/table.md, table.json, table.csv, figures/ ({len(res['figures'])}), report.html "
                f"in {t['tasks_wall_s'] + t['figures_wall_s']:.0f} s")

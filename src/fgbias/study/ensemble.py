@@ -121,12 +121,19 @@ def ensemble_statistics(cfg, cells, results) -> list[dict]:
             for noise in cfg.noise:
                 summ = [results[c.like_r_by[noise].key].summary for c in mine]
                 diag = [results[c.diagnose_by[noise].key].summary for c in mine]
-                out.append({"case": cid, "noise": noise, **cell_statistics(float(r), summ, diag)})
+                out.append({"case": cid, "noise": noise, "handoff": mine[0].like_r_by[noise].params["noise"],
+                            **cell_statistics(float(r), summ, diag)})
     return out
 
 
 def _f(v, fmt="{:.3f}") -> str:
     return "—" if v is None else fmt.format(v)
+
+
+def _handoff(s: dict) -> str:
+    """The hand-off asked for, and the one used where they differ (``auto -> response_sim``)."""
+    used = s.get("handoff", s["noise"])
+    return s["noise"] if used == s["noise"] else f"{s['noise']} → {used}"
 
 
 def ensemble_markdown(stats: list[dict]) -> str:
@@ -137,7 +144,7 @@ def ensemble_markdown(stats: list[dict]) -> str:
     for s in stats:
         checks = ", ".join(f"{k} {'✓' if v else '✗'}" for k, v in s["checks"].items())
         lines.append(
-            f"| {s['case']} | {s['r_input']:g} | {s['noise']} | {s['realizations']} "
+            f"| {s['case']} | {s['r_input']:g} | {_handoff(s)} | {s['realizations']} "
             f"| {s['r_mean']:.4f} ± {_f(s['r_mean_se'], '{:.4f}')} | {_f(s['r_scatter'], '{:.4f}')} | {s['sigma_mean']:.4f} "
             f"| {s['bias_in_sigma']:+.2f} | {s['r_ml']:.4f} ± {_f(s['r_ml_se'], '{:.4f}')} "
             f"| {_f(s.get('coverage68'), '{:.2f}')} | {_f(s.get('coverage95'), '{:.2f}')} | {s['lr_coverage68']:.2f} "
@@ -150,5 +157,5 @@ def ensemble_markdown(stats: list[dict]) -> str:
               f"| case | r_in | hand-off | all | {head} |", "|---|---|---|---|" + "---|" * len(edges)]
     for s in stats:
         cells = " | ".join(f"{_f(b['z2_mean'])} ({b['count_per_map']:.0f})" for b in s["z2_bins"])
-        lines.append(f"| {s['case']} | {s['r_input']:g} | {s['noise']} | {s['z2_mean']:.3f} | {cells} |")
+        lines.append(f"| {s['case']} | {s['r_input']:g} | {_handoff(s)} | {s['z2_mean']:.3f} | {cells} |")
     return "\n".join(lines) + "\n"

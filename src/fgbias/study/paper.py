@@ -20,7 +20,8 @@ Definitions (the paper's, section 4 and Table 2):
   hand-off, the ensemble mean of r with its standard error, the scatter, the coverage, the map's
   chi2/n and its residuals by foreground S/N (:mod:`fgbias.study.ensemble`);
 * ``--noise A,B``: the hand-offs (:mod:`fgbias.separation.handoff`) computed side by side on the
-  same maps; the first one (default ``response``) gives the table's main columns, the tau
+  same maps; the first one (default ``auto``: ``response_sim`` for the cases with indices on
+  patches, ``response`` for the others) gives the table's main columns, the tau
   likelihood and the figures, the others an r column and a bias column each.
 """
 
@@ -36,7 +37,7 @@ import numpy as np
 
 from fgbias.config import CASE_ORDER, CaseConfig, get_case, with_overrides
 from fgbias.errors import ConfigError
-from fgbias.separation.handoff import DEFAULT_HANDOFF
+from fgbias.separation.handoff import DEFAULT_HANDOFF, get_handoff
 from fgbias.study.tasks import Task, canonical_json
 
 R_INPUTS = (0.0, 0.1)
@@ -65,12 +66,12 @@ class StudyConfig:
     tau_likelihood: bool = True
 
     def __post_init__(self) -> None:
-        from fgbias.separation.handoff import get_handoff
+        from fgbias.separation.handoff import check_handoff_name
 
         if not self.noise or len(set(self.noise)) != len(self.noise):
             raise ConfigError(f"--noise needs one or more distinct hand-offs, got {','.join(self.noise) or 'none'}")
         for name in self.noise:
-            get_handoff(name)
+            check_handoff_name(name)
 
     def as_dict(self) -> dict:
         return {"format": STUDY_FORMAT, "cases": list(self.cases), "r_inputs": list(self.r_inputs), "tau": self.tau,
@@ -119,19 +120,31 @@ class CellTasks:
     diagnose_by: dict = field(default_factory=dict)
 
 
+def cell_handoffs(cfg: StudyConfig, case: CaseConfig) -> dict[str, str]:
+    """The concrete hand-off of each of ``cfg.noise`` in one case's cells (``auto`` resolved by
+    :func:`fgbias.separation.handoff.resolve_handoff`: ``response_sim`` where the case's indices
+    are on patches, since the study always knows its simulated sky; ``response`` per pixel)."""
+    from fgbias.separation.handoff import HANDOFFS, resolve_handoff
+
+    nb = case.model.nside_beta
+    patches = nb is not None and nb < cfg.nside
+    return {n: resolve_handoff(n, patches, HANDOFFS) for n in cfg.noise}
+
+
 def build_tasks(cfg: StudyConfig) -> tuple[list[Task], list[CellTasks]]:
     """The task graph of a study (deduplicated: shared simulations appear once)."""
-    from fgbias.separation.handoff import get_handoff
     from fgbias.study import stages
 
     cases = resolve_cases(cfg.cases)
-    reference = any(get_handoff(n).needs_reference_sky for n in cfg.noise)
     tasks: dict[str, Task] = {}
     cells = []
     for k in range(cfg.realizations):
         for r in cfg.r_inputs:
             for case in cases:
                 case_n = with_overrides(case, nside=cfg.nside)
+                # the concrete hand-off behind each requested one (``auto``: by the cell's geometry)
+                handoff = cell_handoffs(cfg, case_n)
+                reference = any(get_handoff(h).needs_reference_sky for h in handoff.values())
                 sim = Task(
                     name=f"simulate/r={r:g}/real={k}/sky={case.id}",
                     func="fgbias.study.stages:simulate_task",
@@ -151,20 +164,22 @@ def build_tasks(cfg: StudyConfig) -> tuple[list[Task], list[CellTasks]]:
                 )
                 lt = (Task(name=f"likelihood_tau/case={case.id}/r={r:g}/real={k}",
                            func="fgbias.study.stages:likelihood_task",
-                           params={"param": "tau", "r": r, "noise": cfg.noise[0]}, deps=(sep.key,),
+                           params={"param": "tau", "r": r, "noise": handoff[cfg.noise[0]]}, deps=(sep.key,),
                            code_deps=stages.LIKE_CODE) if cfg.tau_likelihood else None)
                 like_r, diag = {}, {}
                 for noise in cfg.noise:
                     like_r[noise] = Task(
-                        name=f"likelihood_r/case={case.id}/r={r:g}/real={k}/noise={noise}",
-                        func="fgbias.study.stages:likelihood_task", params={"param": "r", "tau": cfg.tau, "noise": noise},
+                        name=f"likelihood_r/case={case.id}/r={r:g}/real={k}/noise={handoff[noise]}",
+                        func="fgbias.study.stages:likelihood_task",
+                        params={"param": "r", "tau": cfg.tau, "noise": handoff[noise]},
                         deps=(sep.key,), code_deps=stages.LIKE_CODE)
                     # the tau likelihood of this hand-off at the input r has factorized S(r, tau) + N
                     # already: the diagnostic takes its exact chi2 (diagnostics.exact_chi2_from_tau_curve)
                     reuse = (lt.key,) if lt is not None and noise == cfg.noise[0] else ()
                     diag[noise] = Task(
-                        name=f"diagnose/case={case.id}/r={r:g}/real={k}/noise={noise}",
-                        func="fgbias.study.stages:diagnose_task", params={"noise": noise, "r": r, "tau": cfg.tau},
+                        name=f"diagnose/case={case.id}/r={r:g}/real={k}/noise={handoff[noise]}",
+                        func="fgbias.study.stages:diagnose_task",
+                        params={"noise": handoff[noise], "r": r, "tau": cfg.tau},
                         deps=(sim.key, sep.key, *reuse), code_deps=stages.DIAG_CODE)
                 for t in (sim, sep, *like_r.values(), lt, *diag.values()):
                     if t is not None:
@@ -226,12 +241,14 @@ def aggregate(cfg: StudyConfig, cells: list[CellTasks], results: dict) -> list[d
             base = case.baseline
             theirs = [by[(base, r, k)] for k in range(cfg.realizations)] if base is not None else None
             by_noise = {}
+            handoff = cell_handoffs(cfg, case)
             for noise in cfg.noise:
                 per = [results[c.like_r_by[noise].key].summary for c in mine]
                 ref = [results[c.like_r_by[noise].key].summary for c in theirs] if theirs is not None else None
                 by_noise[noise] = _r_columns(per, ref)
                 by_noise[noise]["chi2_per_n"] = float(np.mean([results[c.diagnose_by[noise].key].summary["chi2_per_n"]
                                                                for c in mine]))
+                by_noise[noise]["handoff"] = handoff[noise]
             tau = [results[c.like_tau.key].summary for c in mine] if cfg.tau_likelihood else []
             tb = ([(s["mean"] - results[b.like_tau.key].summary["mean"]) / s["sigma"] for s, b in zip(tau, theirs)]
                   if theirs is not None and tau else [])
@@ -270,6 +287,10 @@ def table_markdown(rows: list[dict]) -> str:
     ids = list(dict.fromkeys(r["case"] for r in rows))
     alts = [k for k in rows[0].get("by_noise", {}) if k != rows[0].get("noise")] if rows else []
     alt_head = "".join(f" | r (r=0.1): {a} | bias (σ): {a}" for a in alts)
+    # with --noise auto the hand-off differs between rows: the most common one is unmarked
+    used = [r.get("handoff") for r in rows if r.get("handoff")]
+    common = max(set(used), key=used.count) if used else None
+    marked = sorted({h for h in used if h != common})
     out = ["| Test | r (r=0): ours | paper | r (r=0.1): ours | paper | bias (σ): ours | paper" + alt_head +
            " | τ (τ=0.1): ours | paper | bias (σ): ours | paper |",
            "|---|---|---|---|---|---|---" + "|---|---" * len(alts) + "|---|---|---|---|"]
@@ -292,17 +313,22 @@ def table_markdown(rows: list[dict]) -> str:
         r1_pap = f"{r1['paper_r_mean']:.3f} ± {r1['paper_r_sigma']:.3f}" if r1 and r1["paper_r_mean"] is not None else "—"
         tau_txt = f"{ref['tau_mean']:.3f} ± {ref['tau_sigma']:.3f}" if ref["tau_mean"] is not None else "—"
         tau_pap = f"{ref['paper_tau_mean']:.3f} ± {ref['paper_tau_sigma']:.3f}" if ref["paper_tau_mean"] is not None else "—"
+        mark = " †" if ref.get("handoff") and ref["handoff"] != common else ""
         out.append(
-            f"| ({cid}) {ref['name']} | {r0_txt(r0)} | {r0_txt(r0, True)} | {r1_txt} | {r1_pap} "
+            f"| ({cid}) {ref['name']}{mark} | {r0_txt(r0)} | {r0_txt(r0, True)} | {r1_txt} | {r1_pap} "
             f"| {_fmt_bias(r1['r_bias_sigma'], r1['r_bias_sigma_se']) if r1 else ''} | {(r1 or {}).get('paper_r_bias_sigma') or '—'} "
             + "".join(_alt_cells(r1, a) for a in alts) +
             f"| {tau_txt} | {tau_pap} | {_fmt_bias(ref['tau_bias_sigma'], ref['tau_bias_sigma_se'])} "
             f"| {ref.get('paper_tau_bias_sigma') or '—'} |"
         )
+    if marked:
+        out.append("")
+        out.append(f"Hand-off {rows[0].get('noise')}: N is {common}, and {', '.join(marked)} in the rows marked † "
+                   f"(indices on patches, where the response at the data biases r low: docs/patches.md section 5).")
     return "\n".join(out) + "\n"
 
 
-CSV_KEYS = ["case", "name", "r_input", "noise", "r_mean", "r_mean_se", "r_sigma", "r_upper95", "r_detached", "r_bias_sigma", "r_bias_sigma_se",
+CSV_KEYS = ["case", "name", "r_input", "noise", "handoff", "r_mean", "r_mean_se", "r_sigma", "r_upper95", "r_detached", "r_bias_sigma", "r_bias_sigma_se",
             "chi2_per_n",
             "tau_mean", "tau_mean_se", "tau_sigma", "tau_bias_sigma", "tau_bias_sigma_se", "paper_r_mean", "paper_r_sigma",
             "paper_r_upper95", "paper_r_bias_sigma", "paper_tau_mean", "paper_tau_sigma", "paper_tau_bias_sigma",

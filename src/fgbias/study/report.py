@@ -24,7 +24,9 @@ def _md_table_to_html(md: str) -> str:
     out = ["<table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in head) + "</tr>"]
     for row in body:
         out.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>")
-    return "\n".join(out) + "</table>"
+    # what follows the table (a note on the marked rows) as paragraphs
+    notes = [ln.strip() for ln in md.strip().splitlines() if ln.strip() and not ln.startswith("|")]
+    return "\n".join(out) + "</table>" + "".join(f"<p>{html.escape(n)}</p>" for n in notes)
 
 
 def _tasks_line(stages: dict) -> str:
@@ -52,7 +54,9 @@ def run_summary(config: dict, timings: dict, provenance: dict) -> list[tuple[str
     cases = config.get("cases") or []
     noise = config.get("noise") or ["marginal"]
     noise = [noise] if isinstance(noise, str) else list(noise)
-    handoff = noise[0] + (" (table, figures, tau)" + "; also " + ", ".join(noise[1:]) + " (r columns)" if len(noise) > 1 else "")
+    what = {"auto": "auto (response_sim where the indices are on patches, response per pixel)"}
+    handoff = what.get(noise[0], noise[0]) + (" (table, figures, tau)" + "; also " + ", ".join(noise[1:]) + " (r columns)"
+                                              if len(noise) > 1 else "")
     rows = [
         ("Run", "QUICK (reduced: for a first look, not the paper's resolution)" if quick else "full"),
         ("Nside (maps)", str(config.get("nside", "?"))),
