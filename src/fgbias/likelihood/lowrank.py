@@ -91,6 +91,21 @@ elsewhere in the range; the tests and ``fgbias bench`` compare it with the dense
 3-sigma range (|Delta ln L| <= 0.01, sigma within 1%).  Outside the range the posterior weight
 is below e^-6 and the curve is the low-rank form plus the residual's linear continuation.
 
+Cost, and why the r curve does not reach 2 s at Nside 16 (issue 10).  Per r curve the method
+needs the fixed part's Cholesky, ``L^-1 Y``, ``G = U^T U`` and its k x k eigendecomposition,
+and the exact values of the check: the residual is 2.1 in ln L across a typical range
+(r = 0-0.3 on the bench map) and curved, so an anchored quadratic through two nodes still misses
+by 5.5e-3 and a cubic (three nodes) by 1.3e-3; a check needs one exact value beyond the fit's
+own, so three dense nodes is the least for a verified |Delta ln L| <= 0.01.  On the 2-core
+reference machine (medians of 5, n = 4546, k = 1050): assembly 0.105 s, Cholesky 0.313 s,
+``L^-1 Y`` 0.225 s, Gram 0.049 s, eigendecomposition 0.129 s, so 4 x (0.105 + 0.313) + 0.40 =
+2.08 s of primitives; the whole curve takes 2.4-2.6 s.  What was tried and measured: a blocked
+Cholesky from BLAS-3 calls (no faster than OpenBLAS's dpotrf); single-precision nodes (2x faster
+factorizations, but ln L errors of 1e-4 at the bench's noise grow to 7.6e-3 at 0.03 uK, beyond
+the check's margin without a guard the method cannot verify cheaply); splitting the cut by r
+information per E and B (the dropped information is alike in both: 27.3 against 27.6); a larger
+``l_cut`` (the residual's curvature comes from l = 23-64, the eigendecomposition grows as k^3).
+
 Numerics: Cholesky, triangular solves and symmetric eigendecompositions only, no explicit
 inverse.  All quantities in uK_CMB (maps) and uK_CMB^2 (covariances, spectra).
 """

@@ -85,6 +85,17 @@ class Handoff:
     needs_reference_sky: bool = False
 
 
+#: Simulations averaged by ``response_sim`` (``separate(..., sim_draws=)``), in antithetic pairs:
+#: each costs one exact separation.  The mean of K first-order covariances has a random error
+#: that biases r high; a pair ``+n*, -n*`` cancels its part odd in the noise exactly.  Measured on
+#: the same maps (scripts/patch_noise_correlation.py kconv / kanti, posterior-mean r): with
+#: independent draws K = 1 and K = 4 were +0.59 and +0.20 sigma above K = 16 on F4 (a wrong prior
+#: holds the indices off the truth); one antithetic pair is +0.08 +- 0.03 sigma above four pairs
+#: there and +0.00 +- 0.01 sigma for test 1 (docs/patches.md section 5,
+#: docs/results/response_sim_antithetic.json).
+SIM_DRAWS = 2
+
+
 @dataclass(frozen=True)
 class HandoffContext:
     """What a hand-off may use beyond the posterior.
@@ -96,11 +107,13 @@ class HandoffContext:
         simulate.
     reference_sky : ndarray (U, P, C) or None
         The noise-free sky in the unit layout, uK_RJ.
+    sim_draws : int
+        Simulations of the hand-offs that simulate (even: antithetic pairs), :data:`SIM_DRAWS` by default.
     """
 
     rng: np.random.Generator
     reference_sky: np.ndarray | None = None
-    sim_draws: int = 2
+    sim_draws: int = SIM_DRAWS
 
 
 HANDOFFS: dict[str, Handoff] = {}
@@ -108,14 +121,6 @@ HANDOFFS: dict[str, Handoff] = {}
 AUTO = "auto"
 #: The hand-off ``fgbias likelihood`` and ``fgbias paper`` use unless told otherwise.
 DEFAULT_HANDOFF = AUTO
-#: Simulations averaged by ``response_sim`` (``separate(..., sim_draws=)``), in antithetic pairs:
-#: each costs one exact separation.  The mean of K first-order covariances has a random error
-#: that biases r high; a pair ``+n*, -n*`` cancels its part odd in the noise exactly.  Measured
-#: (scripts/patch_noise_correlation.py kconv / kanti, the same maps): with independent draws K = 4
-#: was 0.28 +- 0.11 sigma above K = 16 on F4 (a wrong prior holds the indices off the truth) and
-#: single draws scattered by up to 0.6 sigma on test 1; one antithetic pair is within the
-#: scatter of four pairs (docs/patches.md section 5, docs/results/response_sim_antithetic.json).
-SIM_DRAWS = 2
 
 
 def check_sim_draws(k) -> int:
