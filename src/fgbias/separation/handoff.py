@@ -13,7 +13,7 @@ registered hand-off and writes each as its own covariance file
     (Commander's CMB posterior from the Gibbs chain).  Calibrated for skies whose indices are
     drawn from the index prior; conservative for skies that sit at the prior means, where it
     biases r low (issue 8; ``docs/handoff.md``).
-``response`` (default)
+``response`` (what ``auto`` uses per pixel)
     The frequentist covariance of the posterior-mean map over noise realizations, to first
     order: ``J W^-1 J^T`` with ``J = dE[a_cmb | d]/dd = Cov_post(a_cmb, A(beta) a) W``
     (:mod:`fgbias.separation.response`).  It is the map's error about its own mean, so the
