@@ -128,7 +128,7 @@ def run_likelihood(
     (:mod:`fgbias.likelihood.lowrank`), the reference they are tested against.
     """
     from fgbias.atomic import atomic_directory, check_output
-    from fgbias.separation.handoff import DEFAULT_HANDOFF, check_handoff_name, get_handoff
+    from fgbias.separation.handoff import DEFAULT_HANDOFF, check_handoff_name
     from fgbias.io import provenance, write_json
     from fgbias.likelihood.pixlike import PixelLikelihood, default_r_grid
     from fgbias.likelihood.plot import plot_curve, plot_surface
@@ -144,8 +144,8 @@ def run_likelihood(
         raise ConfigError(f"--points must be at least 3, got {points}")
     r_grid = None if r_max is None else default_r_grid(r_max, points)
     requested = DEFAULT_HANDOFF if noise is None else check_handoff_name(noise)
+    # a registered hand-off (resolve_handoff checked the name) or marginal
     noise, fallback = _choose_noise(Path(sepdir), noise, DEFAULT_HANDOFF)
-    get_handoff(noise)
     # the output folder before any reading: --out SEPDIR --overwrite must not destroy the input
     check_output(Path(out), overwrite, inputs=(Path(sepdir), mask))
 
