@@ -1,8 +1,10 @@
 """Shared fixtures of the test suite.
 
-``shared_dir``: the read-only data folder ``../shared`` next to the repository (real-sky maps,
-WMAP maps, HEALPix tables, the paper); tests that compare against it are skipped where it is
-absent (e.g. a fresh clone without the data).
+``test_data``: the folder ``tests/data`` of reference data fgbias did not make (HEALPix's pixel
+window table, the SpDust2 table, WMAP 7-year maps), copied from the project's ``../shared`` by
+``scripts/make_test_data.py`` (provenance: ``tests/data/PROVENANCE.md``), so the suite runs on a
+fresh clone. ``pysm2``: the PySM 2 benchmark maps' Stokes fields that the tests use, from the
+same folder.
 
 ``ref``: independent reference implementations (astropy, scipy quadrature) of physics that
 several test files compare against.
@@ -25,7 +27,7 @@ from scipy.integrate import quad
 from scipy.optimize import brentq
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT / ".." / "shared"
+TEST_DATA = ROOT / "tests" / "data"
 
 #: The run that ``sim_dir`` writes (Nside 16, the simulator's default).
 SIM_ARGS = ("--test", "1", "--r", "0.1", "--seed", "3")
@@ -39,10 +41,22 @@ def run_cli(argv: list[str]) -> int:
 
 
 @pytest.fixture(scope="session")
-def shared_dir() -> Path:
-    if not (SHARED / "data").is_dir():
-        pytest.skip(f"shared data folder not found: {SHARED}")
-    return SHARED.resolve()
+def test_data() -> Path:
+    return TEST_DATA
+
+
+def read_pysm2(name: str, fields: str = "IQU") -> np.ndarray:
+    """Stokes ``fields`` of the PySM 2 map ``shared/data/pysm2/<name>_64.fits`` (Nside 64, RING,
+    uK_RJ), as float64 rows: the file's float32 values, kept bit for bit in
+    ``tests/data/pysm2_nside64.npz`` (only the fields some test reads are kept; another one is a
+    KeyError: add it to ``scripts/make_test_data.py``)."""
+    with np.load(TEST_DATA / "pysm2_nside64.npz") as z:
+        return np.stack([z[f"{name}_64_{s}"].astype(np.float64) for s in fields])
+
+
+@pytest.fixture(scope="session")
+def pysm2():
+    return read_pysm2
 
 
 @pytest.fixture(scope="session")

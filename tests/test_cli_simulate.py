@@ -114,6 +114,9 @@ def test_resolved_config_and_provenance(sim_dir: Path) -> None:
     assert prov["seeds"]["seed"] == 3 and prov["seeds"]["realization"] == 0
     assert prov["case"] == "1" and prov["r"] == 0.1 and prov["nside"] == 16
     assert "git_commit" in prov and "command_line" in prov
+    # the CMB's truth, the lensing amplitude included (issue 21; also in [simulation.cmb])
+    assert prov["cmb"] == {"enabled": True, "r": 0.1, "tau": 0.1, "a_lens": 1.0}
+    assert data["simulation"]["cmb"]["a_lens"] == 1.0
 
 
 # --------------------------------------------------------------------------- reproducibility

@@ -124,6 +124,11 @@ def test_defaults_fill_a_minimal_case(tmp_path) -> None:
         ({"model": {"dust": {"beta": {"mean": 1.5, "sigma": 0.5, "bounds": [2.0, 3.0]}}}}, ["exclude", "1.5"]),
         ({"model": {"dust": {"beta": {"mean": 1.5}}}}, ["missing key 'model.dust.beta.sigma'"]),
         ({"model": {"nside_beta": 3}}, ["nside_beta", "3"]),
+        # issue 21: the lensing amplitude of the simulated CMB
+        ({"simulation": {"cmb": {"a_lens": -0.1}}}, ["simulation.cmb.a_lens", "finite number >= 0", "-0.1"]),
+        ({"simulation": {"cmb": {"a_lens": float("nan")}}}, ["simulation.cmb.a_lens", "finite number >= 0", "nan"]),
+        ({"simulation": {"cmb": {"a_lens": float("inf")}}}, ["simulation.cmb.a_lens", "inf"]),
+        ({"simulation": {"cmb": {"a_lens": "half"}}}, ["simulation.cmb.a_lens", "'half'"]),
     ],
 )
 def test_validation_messages(data, words) -> None:
@@ -247,3 +252,17 @@ def test_nside_helper_bounds() -> None:
     for n in (0, 3, 12, 128):
         with pytest.raises(ValueError):
             config._check_nside(n, 4, 64)
+
+
+def test_lensing_amplitude_defaults_to_one_and_round_trips() -> None:
+    """Issue 21: ``simulation.cmb.a_lens`` (1 = no delensing) is set in the case, validated, and
+    written to the resolved TOML, from which it loads back."""
+    import tomllib
+
+    assert get_case("1").simulation.cmb.a_lens == 1.0
+    case = case_from_dict({"id": "x", "name": "x", "simulation": {"cmb": {"a_lens": 0.3}}}, "my.toml")
+    assert case.simulation.cmb.a_lens == 0.3
+    text = dump_toml(case)
+    assert tomllib.loads(text)["simulation"]["cmb"]["a_lens"] == 0.3
+    assert case_from_dict(tomllib.loads(text)) == case
+    assert case_from_dict({"id": "x", "name": "x", "simulation": {"cmb": {"a_lens": 0}}}).simulation.cmb.a_lens == 0.0

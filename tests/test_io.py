@@ -1,5 +1,6 @@
 """fgbias.io: writing maps that state their unit, reading any HEALPix map, and the real WMAP
-7-year maps of ../shared/data/wmap7 (Nside 32, I/Q/U in mK_CMB, no unit in their headers).
+7-year maps of shared/data/wmap7 (Nside 32, I/Q/U in mK_CMB, no unit in their headers), copied
+unchanged to tests/data/wmap7 (tests/data/PROVENANCE.md).
 """
 
 from __future__ import annotations
@@ -28,9 +29,9 @@ def _abs_lat(nside: int) -> np.ndarray:
     return np.abs(lat)
 
 
-def _wmap(shared_dir, name: str) -> np.ndarray:
+def _wmap(test_data, name: str) -> np.ndarray:
     """The raw file content (I, Q, U), read with astropy only: the reference for read_map."""
-    with fits.open(shared_dir / "data" / "wmap7" / name) as hdul:
+    with fits.open(test_data / "wmap7" / name) as hdul:
         assert hdul[1].header["ORDERING"].strip() == "RING"
         return np.stack([np.asarray(hdul[1].data.field(k), dtype=np.float64).ravel() for k in range(3)])
 
@@ -132,17 +133,17 @@ def test_bad_maps(tmp_path) -> None:
 # --------------------------------------------------------------------------- real WMAP maps
 
 
-def test_wmap_needs_a_unit(shared_dir) -> None:
+def test_wmap_needs_a_unit(test_data) -> None:
     for band in (V_BAND, W_BAND):
         with pytest.raises(MapError) as info:
-            read_map(shared_dir / "data" / "wmap7" / band, fields=(1, 2))
+            read_map(test_data / "wmap7" / band, fields=(1, 2))
         assert "missing unit" in str(info.value) and band in str(info.value) and "\n" not in str(info.value)
 
 
 @pytest.mark.parametrize("band,freq", [(V_BAND, 61.0), (W_BAND, 94.0)])
-def test_wmap_conversion_and_downgrade(shared_dir, ref, band: str, freq: float) -> None:
-    path = shared_dir / "data" / "wmap7" / band
-    raw = _wmap(shared_dir, band)
+def test_wmap_conversion_and_downgrade(test_data, ref, band: str, freq: float) -> None:
+    path = test_data / "wmap7" / band
+    raw = _wmap(test_data, band)
     factor = 1e3 * ref.cmb_to_rj(freq)  # mK_CMB -> uK_RJ, astropy
     full = read_map(path, fields=(1, 2), unit="mK_CMB", to_unit="uK_RJ", freq_ghz=freq)
     assert (full.nside, full.unit) == (32, "uK_RJ")
@@ -156,7 +157,7 @@ def test_wmap_conversion_and_downgrade(shared_dir, ref, band: str, freq: float) 
     np.testing.assert_allclose(low.maps, raw[1:, children].mean(axis=-1) * factor, rtol=1e-10, atol=1e-12)
 
 
-def test_wmap_polarization_is_physical(shared_dir) -> None:
+def test_wmap_polarization_is_physical(test_data) -> None:
     """Orders of magnitude of the real V-band polarization at Nside 16 (61 GHz, uK_RJ).
 
     Measured (issue 2 note): at |b| > 50 deg the median polarized intensity is 3.1 uK (5.6 uK at
@@ -167,7 +168,7 @@ def test_wmap_polarization_is_physical(shared_dir) -> None:
     61 GHz (r = 0.80 in Q at |b| < 10 deg), which checks the polarization convention (COSMO in
     both): a flipped U or a swapped Q/U would destroy the correlation.
     """
-    path = shared_dir / "data" / "wmap7" / V_BAND
+    path = test_data / "wmap7" / V_BAND
     v16 = read_map(path, fields=(1, 2), unit="mK_CMB", to_unit="uK_RJ", freq_ghz=61.0, nside=16).maps
     v32 = read_map(path, fields=(1, 2), unit="mK_CMB", to_unit="uK_RJ", freq_ghz=61.0).maps
     hi16, hi32 = _abs_lat(16) > 50, _abs_lat(32) > 50
@@ -186,10 +187,10 @@ def test_wmap_polarization_is_physical(shared_dir) -> None:
     assert 3.0 < p_plane < 20.0  # measured 5.3 uK_RJ
 
 
-def test_units_and_resolutions_agree(shared_dir, ref, tmp_path) -> None:
+def test_units_and_resolutions_agree(test_data, ref, tmp_path) -> None:
     """The same sky written in K_RJ at Nside 64, and in MJy/sr, reads back as the mK_CMB original."""
-    path = shared_dir / "data" / "wmap7" / V_BAND
-    raw = _wmap(shared_dir, V_BAND)[1:]
+    path = test_data / "wmap7" / V_BAND
+    raw = _wmap(test_data, V_BAND)[1:]
     up = np.asarray(hp.ud_grade(raw, 64))  # each Nside-32 pixel repeated 4 times
     krj = tmp_path / "v_krj64.fits"
     write_map(krj, up * 1e-3 * ref.cmb_to_rj(61.0), "K_RJ", freq_ghz=61.0)
@@ -202,8 +203,8 @@ def test_units_and_resolutions_agree(shared_dir, ref, tmp_path) -> None:
     np.testing.assert_allclose(read_map(mjy, to_unit="mK_CMB").maps, raw, rtol=1e-10, atol=1e-14)
 
 
-def test_wmap_mask_is_dimensionless(shared_dir) -> None:
-    path = shared_dir / "data" / "wmap7" / MASK
+def test_wmap_mask_is_dimensionless(test_data) -> None:
+    path = test_data / "wmap7" / MASK
     with pytest.raises(MapError, match="missing unit"):
         read_map(path, fields=(0,))
     mf = read_map(path, fields=(0,), unit="dimensionless")

@@ -2,13 +2,12 @@
 
 References: astropy's Planck function (``astropy.modeling.physical_models.BlackBody``), the
 FDS99 energy balance integrated numerically with ``scipy.integrate.quad`` (not the zeta/Gamma
-closed form fgbias uses), the PySM 2 free-free maps and the SpDust2 table in ``../shared``
-interpolated with scipy. All SEDs are antenna-temperature (K_RJ) scalings, i.e. intensity / nu^2.
+closed form fgbias uses), the PySM 2 free-free maps and the SpDust2 table of ``shared/data/pysm2``
+(copied to ``tests/data``: conftest ``pysm2``, ``test_data``) interpolated with scipy. All SEDs are antenna-temperature (K_RJ) scalings, i.e. intensity / nu^2.
 """
 
 from __future__ import annotations
 
-import healpy as hp
 import numpy as np
 import pytest
 from scipy.interpolate import interp1d
@@ -76,10 +75,8 @@ def test_two_component_dust_formula(ref) -> None:
                                rtol=1e-12)
 
 
-def test_free_free_index_against_pysm(shared_dir) -> None:
-    pysm = shared_dir / "data" / "pysm2"
-    i30 = hp.read_map(str(pysm / "check4freef_30p0_64.fits"), field=0, dtype=np.float64)
-    i100 = hp.read_map(str(pysm / "check4freef_100p0_64.fits"), field=0, dtype=np.float64)
+def test_free_free_index_against_pysm(pysm2) -> None:
+    i30, i100 = pysm2("check4freef_30p0", "I")[0], pysm2("check4freef_100p0", "I")[0]
     assert np.all(i30 > 0)
     index = np.log(i100 / i30) / np.log(100.0 / 30.0)
     # float32 maps: relative rounding 6e-8 per map -> 1e-7 on the index; 1e-5 leaves margin
@@ -91,13 +88,13 @@ def test_free_free_index_against_pysm(shared_dir) -> None:
     assert FreeFreeSim().beta == FreeFreeModel().beta == -2.14
 
 
-def _spdust_reference(shared_dir):
-    table = np.loadtxt(shared_dir / "data" / "pysm2" / "emissivity.txt")
+def _spdust_reference(test_data):
+    table = np.loadtxt(test_data / "spdust2_emissivity.txt")  # shared/data/pysm2/emissivity.txt
     return table[:, 0], table[:, 1]
 
 
-def test_spinning_dust_against_table(shared_dir) -> None:
-    nu_tab, j_tab = _spdust_reference(shared_dir)
+def test_spinning_dust_against_table(test_data) -> None:
+    nu_tab, j_tab = _spdust_reference(test_data)
     # at the table's own nodes no interpolation is involved: T_RJ ∝ j_nu / nu^2 exactly
     idx = np.searchsorted(nu_tab, [5.0, 10.0, 20.0, 30.0, 44.0, 70.0, 100.0, 143.0, 200.0])
     nodes, j_nodes = nu_tab[idx], j_tab[idx]
@@ -110,8 +107,8 @@ def test_spinning_dust_against_table(shared_dir) -> None:
     np.testing.assert_allclose(sed.spinning_dust(NU[NU < 500], 30.0), ref, rtol=1e-10)
 
 
-def test_spinning_dust_peak(shared_dir) -> None:
-    nu_tab, j_tab = _spdust_reference(shared_dir)
+def test_spinning_dust_peak(test_data) -> None:
+    nu_tab, j_tab = _spdust_reference(test_data)
     grid = np.geomspace(5.0, 300.0, 4000)  # spacing 0.1% in frequency
     t_rj = sed.spinning_dust(grid, 30.0)
     # j_nu (intensity, the quantity SpDust2 tabulates) peaks near 30 GHz for the CNM table

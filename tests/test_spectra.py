@@ -20,8 +20,8 @@ from fgbias import spectra
 from fgbias.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT / ".." / "shared"
-HEALPY_DATA = SHARED / "data" / "healpy"
+#: healpy 1.14.0's pixel_window_n0016.fits (shared/data/healpy), copied unchanged: tests/data/PROVENANCE.md
+HEALPY_TABLE_16 = ROOT / "tests" / "data" / "pixel_window_n0016.fits"
 
 
 def _load_script():
@@ -152,7 +152,7 @@ def test_load_spectra_sum_and_errors() -> None:
 
 def test_pixel_window_matches_healpix_table() -> None:
     temperature, polarization = spectra.pixel_window(16)
-    with fits.open(HEALPY_DATA / "pixel_window_n0016.fits") as hdul:
+    with fits.open(HEALPY_TABLE_16) as hdul:
         ref_t = np.asarray(hdul[1].data["TEMPERATURE"], dtype=np.float64)
         ref_p = np.asarray(hdul[1].data["POLARIZATION"], dtype=np.float64)
     np.testing.assert_array_equal(temperature, ref_t)
@@ -177,3 +177,66 @@ def test_missing_camb_is_a_user_error(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(__import__("sys").modules, "camb", None)
     with pytest.raises(ConfigError, match=r"pip install fgbias\[camb\]"):
         spectra.scalar_tensor(0.0875, camb=True)
+
+
+def test_interpolation_between_the_nodes_against_camb() -> None:
+    """Issue 21: the spectra between the shipped values (one cubic spline in tau per spectrum and
+    multipole) against CAMB at off-grid tau, to the stated relative accuracy for ell <= 64, and
+    the ln L error they make at LiteBIRD-class noise (dense likelihood, Nside 8, 0.01 uK, 74%
+    mask; the module docstring has the measurements at more values and at Nside 16)."""
+    pytest.importorskip("camb")
+    from fgbias.likelihood import PixelLikelihood
+    from fgbias.products import CMBCovariance
+    from fgbias.seeds import stream
+    from fgbias.sky.cmb import cmb_realization
+    from fgbias.sky.mask import p06like_mask
+
+    nside, sigma = 8, 0.01
+    mask = p06like_mask(nside)
+    cov = CMBCovariance("diagonal", np.full((2, 12 * nside**2), sigma**2))
+    # tau, its accuracy, the shipped tau of the map, the ln L bound (measured 9.5e-5, 1.4e-3)
+    for tau, rtol, tau_map, dlnl in ((0.1025, spectra.INTERPOLATION_RTOL, 0.1, 1e-3),
+                                     (0.0325, spectra.INTERPOLATION_RTOL_LOW, 0.035, 5e-3)):
+        ref_s, ref_t = spectra.compute_with_camb(tau)
+        s, t = spectra.scalar_tensor(tau, interpolate=True)
+        assert s.tau == t.tau == tau
+        for name, got, ref in (("scalar EE", s.ee, ref_s.ee), ("scalar BB", s.bb, ref_s.bb),
+                               ("tensor EE", t.ee, ref_t.ee), ("tensor BB", t.bb, ref_t.bb)):
+            worst = np.max(np.abs(got[2:65] / ref[2:65] - 1))
+            assert worst <= rtol, (tau, name, worst)
+        m = cmb_realization(nside, 0.001, 5, tau=tau_map) + sigma * stream(5, "noise", 0, "spectra-test").standard_normal(
+            (2, 12 * nside**2))
+        mine = PixelLikelihood(m, cov, mask, dense=True).log_likelihood(0.001, tau)[0][0]
+        camb = PixelLikelihood(m, cov, mask, dense=True, spectra=lambda _t: (ref_s, ref_t), taus=[tau]).log_likelihood(
+            0.001, tau)[0][0]
+        assert abs(mine - camb) < dlnl, (tau, mine - camb)
+
+
+def test_interpolation_keeps_the_nodes_and_refuses_to_extrapolate() -> None:
+    for i in (0, 14, 34):
+        tau = float(spectra.tau_grid()[i])
+        for a, b in zip(spectra.scalar_tensor(tau, interpolate=True), spectra.scalar_tensor(tau)):
+            np.testing.assert_array_equal(a.as_array(), b.as_array())
+    # continuous across a node and between the neighbours' values
+    lo, mid, hi = (spectra.scalar_tensor(t, interpolate=True)[0].ee[5] for t in (0.0999999, 0.1, 0.1000001))
+    assert abs(lo / mid - 1) < 1e-5 and abs(hi / mid - 1) < 1e-5
+    assert spectra.tau_range() == (0.03, 0.2)
+    for bad in (0.029, 0.2001):
+        with pytest.raises(ConfigError, match="outside the range of the shipped spectra"):
+            spectra.scalar_tensor(bad, interpolate=True)
+    with pytest.raises(ConfigError, match="interpolate=True"):
+        spectra.scalar_tensor(0.1025)
+
+
+def test_lensing_amplitude_scales_the_scalar_bb_only() -> None:
+    s1, t1 = spectra.scalar_tensor(0.1)
+    s3, t3 = spectra.scalar_tensor(0.1, a_lens=0.3)
+    np.testing.assert_array_equal(s3.bb, 0.3 * s1.bb)
+    for x in ("tt", "ee", "te"):
+        np.testing.assert_array_equal(getattr(s3, x), getattr(s1, x))
+    np.testing.assert_array_equal(t3.as_array(), t1.as_array())
+    total = spectra.load_spectra(r=0.1, tau=0.1, a_lens=0.0)
+    np.testing.assert_allclose(total.bb, 0.1 * t1.bb, rtol=1e-15)
+    for bad in (-1.0, float("nan"), float("inf"), "x"):
+        with pytest.raises(ConfigError, match="A_lens must be a"):
+            spectra.scalar_tensor(0.1, a_lens=bad)

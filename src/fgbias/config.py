@@ -39,6 +39,17 @@ def _check_nside(value: int, lo: int = 1, hi: int = 64, what: str = "nside") -> 
 class CMBSim(_Strict):
     enabled: bool = Field(True, description="include the CMB")
     tau: float = Field(0.1, description="optical depth of the simulated CMB (must be on the shipped tau grid)")
+    # issue 21: the lensing amplitude of the simulated CMB (fgbias.spectra, "Lensing amplitude");
+    # the likelihood reads it back from the simulation folder (fgbias likelihood --a-lens)
+    a_lens: float = Field(1.0, description="lensing amplitude: the lensed scalar BB is multiplied by it "
+                          "(1 = no delensing, 0.3 = 70% of the lensing B power removed); EE unchanged")
+
+    @field_validator("a_lens")
+    @classmethod
+    def _a_lens(cls, v: float) -> float:
+        if not (math.isfinite(v) and v >= 0.0):
+            raise ValueError(f"a_lens must be a finite number >= 0 (1 = no delensing), got {v}")
+        return v
 
 
 class TemplateSim(_Strict):
@@ -308,6 +319,8 @@ def describe_simulation(sim: SimulationConfig) -> str:
         parts.append(f"{100 * sim.spinning_dust.pol_fraction:g}% pol spinning dust")
     if sim.instrument != ["planck"]:
         parts.append("channels: " + "+".join(sim.instrument))
+    if sim.cmb.a_lens != 1.0:
+        parts.append(f"CMB A_lens={sim.cmb.a_lens:g}")
     return "; ".join(parts)
 
 

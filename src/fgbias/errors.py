@@ -24,6 +24,16 @@ class MapError(FgbiasError):
     """A map that cannot be used: wrong length, NaN pixels, unknown unit, bad Nside."""
 
 
+class NumericalError(FgbiasError):
+    """A result that cannot be made reliable (a posterior the sampler's grid cannot resolve, say).
+
+    Not the user's input and not a crash: one line naming what failed and where, exit status 3,
+    and nothing is written.  (Input errors keep status 2, bugs status 1.)
+    """
+
+    exit_code = 3
+
+
 class Interrupted(BaseException):
     """SIGINT or SIGTERM arrived: unwinds the stack (so every ``finally`` and temporary-folder
     clean-up runs) and becomes exit status 128 + signal number in :func:`fgbias.cli.main`.

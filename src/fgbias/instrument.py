@@ -1,6 +1,6 @@
 """Instruments as data: channels, frequencies and white-noise levels.
 
-Presets live in ``fgbias/data/instruments.toml`` (Planck, WMAP K, C-BASS); a user instrument is
+Presets live in ``fgbias/data/instruments.toml`` (Planck, WMAP K, C-BASS, LiteBIRD and its 600-GHz extension); a user instrument is
 a TOML file of the same form, so a new experiment needs no code.  Noise is white and diagonal
 (the paper's assumption; no 1/f), equal in Q and U, and stored as a map depth in
 uK_CMB arcmin, from which the per-pixel sigma at any Nside follows as depth / pixel side.

@@ -25,6 +25,44 @@ of ``tau`` or another cosmology are computed at run time with CAMB (:func:`compu
 optional dependency ``pip install fgbias[camb]``); the script calls the same function, so
 there is one implementation.
 
+Between the grid values (issue 21): ``scalar_tensor(tau, interpolate=True)`` interpolates the
+shipped ``C_ell(tau)`` in ``tau``, one not-a-knot cubic spline per spectrum and multipole
+through the 35 nodes (the nodes themselves are returned unchanged).  At LiteBIRD-class noise the
+tau posterior is ~0.002 wide, below the grid step, so the likelihood needs spectra at any
+``tau`` of ``[0.03, 0.20]``, and a CAMB run (~2 s) per point would cost more than the point.
+Measured against CAMB (the installed version reproduces the shipped nodes to < 1e-15) at 14
+off-grid values from 0.031 to 0.1975 (midpoints of intervals, and 0.101), for ``2 <= ell <= 64``
+(the band limit at Nside 16), worst over scalar EE and BB and tensor EE and BB:
+
+* ``tau >= 0.05``: relative error at most 1.2e-4 (:data:`INTERPOLATION_RTOL`; scalar EE 4e-5 ..
+  3e-6, tensor EE <= 1e-4, tensor BB <= 4e-6, lensed BB <= 7e-6);
+* ``0.03 <= tau < 0.05``: at most 1.0e-3 (:data:`INTERPOLATION_RTOL_LOW`; scalar EE at
+  ``ell = 7-12`` and tensor EE at ``ell = 2-5``, where the bump moves fastest).  Splines of
+  ``ln C_ell``, of ``C_ell / tau^2``, in ``ln tau`` or ``sqrt tau``, and quintic or septic
+  splines were no better (1.1e-3 to 3.5e-3 worst), and CAMB itself is not smooth there at
+  that level: its tensor EE at ``ell = 2`` jitters by 5e-4 between values 0.0005 apart near
+  ``tau = 0.044``.  A finer shipped grid below 0.05 would be the remedy.
+
+Induced ln L error (``tests/test_spectra.py``; dense likelihood at LiteBIRD-class noise,
+Nside 8 at 0.01 uK and Nside 16 at 0.02 uK per pixel, 74% mask, CAMB spectra at the off-grid
+tau against interpolated ones): |Delta ln L| <= 1.6e-4 at tau = 0.101, 0.1025, 0.1275 and
+0.1975, against the likelihoods' tolerance of 0.01; at tau = 0.0325 it is 1.4e-3 (Nside 8)
+and 7.3e-3 (Nside 16), close to that tolerance, so posteriors below tau = 0.05 carry that
+caveat (a likelihood summary's ``grid`` says ``spectra_interpolated`` and ``spectra_rtol``).
+Outside ``[0.03, 0.20]`` nothing is extrapolated: a :class:`ConfigError` names the range.
+
+Lensing amplitude
+-----------------
+``A_lens`` scales the lensing B modes: the lensed scalar spectra are used with
+``BB -> A_lens BB`` (``A_lens = 1``: no delensing; ``0.3``: 70% of the lensing B power removed),
+TT, EE and TE unchanged.  At ``r = 0`` the scalar BB is lensing alone (the lensed scalar BB of
+CAMB), so this is the usual template-delensing parametrization.  EE keeps its lensed value:
+lensing changes EE by at most 2% at ``ell <= 64`` (in the trough near ``ell = 23``, which it
+fills; CAMB's lensed against unlensed EE at ``tau = 0.1``), so the delensed EE would differ by
+up to ``2% x (1 - A_lens)`` there, which this parametrization leaves out.  The simulator (:mod:`fgbias.sky.cmb`)
+and the likelihood's signal covariance (:mod:`fgbias.likelihood.pixlike`) both take their
+spectra from :func:`scalar_tensor` with the same ``a_lens``, which keeps them consistent.
+
 Band limit and windows
 ----------------------
 The harmonic band limit of the project is ``lmax = 4 Nside`` (:func:`lmax_for_nside`); the
@@ -66,6 +104,11 @@ CAMB_MAX_ETA_K_TENSOR = 1200.0
 SHIPPED_NSIDES = (4, 8, 16, 32, 64)
 
 _TAU_MATCH = 1e-9  # how close a requested tau must be to a grid value [dimensionless]
+#: Largest relative error of the tau interpolation against CAMB for ``2 <= ell <= 64``, for
+#: ``tau >= LOW_TAU`` and below it (module docstring); ``tests/test_spectra.py`` checks both.
+INTERPOLATION_RTOL = 2e-4
+INTERPOLATION_RTOL_LOW = 1.5e-3
+LOW_TAU = 0.05
 
 _SPECTRA_FILE = "cmb_spectra.h5"
 _WINDOW_FILE = "pixel_windows.h5"
@@ -256,6 +299,17 @@ def _check_tau(tau: float) -> float:
     return tau
 
 
+def check_a_lens(a_lens: float, what: str = "A_lens") -> float:
+    """``a_lens`` as a float, or ConfigError unless it is finite and >= 0 (1 = no delensing)."""
+    try:
+        value = float(a_lens)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{what} must be a number >= 0 (1 = no delensing), got {a_lens!r}") from None
+    if isinstance(a_lens, bool) or not (math.isfinite(value) and value >= 0.0):
+        raise ConfigError(f"{what} must be a finite number >= 0 (1 = no delensing), got {a_lens!r}")
+    return value
+
+
 def _check_r(r: float) -> float:
     r = float(r)
     if not (math.isfinite(r) and r >= 0.0):
@@ -393,9 +447,16 @@ def _grid_index(tau: float) -> int:
         step = (grid[-1] - grid[0]) / (grid.size - 1)
         raise ConfigError(
             f"tau={tau} is not on the shipped grid {grid[0]:g}..{grid[-1]:g} in steps of "
-            f"{step:g}; pass camb=True to compute it with CAMB"
+            f"{step:g}; pass interpolate=True to interpolate between them or camb=True to compute it with CAMB"
         )
     return i
+
+
+def tau_range() -> tuple[float, float]:
+    """``(first, last)`` optical depth of the shipped grid: where :func:`scalar_tensor` can
+    interpolate (``0.03, 0.20``)."""
+    grid = tau_grid()
+    return float(grid[0]), float(grid[-1])
 
 
 def scalar_tensor(
@@ -403,18 +464,29 @@ def scalar_tensor(
     *,
     camb: bool = False,
     cosmology: dict[str, Any] | None = None,
+    interpolate: bool = False,
+    a_lens: float = 1.0,
 ) -> tuple[CMBSpectra, CMBSpectra]:
     """Lensed scalar spectra and tensor spectra at ``r = 1``, for optical depth ``tau``.
 
     Parameters
     ----------
     tau : float, optional
-        Optical depth; must be on :func:`tau_grid` (to 1e-9) unless CAMB is used.
+        Optical depth; must be on :func:`tau_grid` (to 1e-9) unless CAMB is used or
+        ``interpolate`` is set.
     camb : bool, optional
         Compute with CAMB at run time (:func:`compute_with_camb`) instead of reading the
         shipped grid.  Implied when ``cosmology`` is given.
     cosmology : dict, optional
         Overrides of :func:`fiducial_cosmology`; forces a CAMB computation.
+    interpolate : bool, optional
+        Off the grid, interpolate the shipped spectra in ``tau`` (cubic spline per ``ell``,
+        module docstring) instead of raising;
+        ``tau`` must lie in :func:`tau_range`.  On the grid the shipped values are returned.
+        (Relative accuracy :data:`INTERPOLATION_RTOL` for ``tau >= LOW_TAU``,
+        :data:`INTERPOLATION_RTOL_LOW` below.)
+    a_lens : float, optional
+        Lensing amplitude: the scalar BB is multiplied by it (1 = no delensing; finite, >= 0).
 
     Returns
     -------
@@ -422,9 +494,45 @@ def scalar_tensor(
         ``C_ell`` in ``uK_CMB^2`` on ``ell = 0..300``; ``scalar.r == 0``, ``tensor.r == 1``.
     """
     tau = _check_tau(tau)
+    a_lens = check_a_lens(a_lens)
     if camb or cosmology is not None:
-        return compute_with_camb(tau, cosmology)
-    return _grid_entry(_grid_index(tau))
+        scalar, tensor = compute_with_camb(tau, cosmology)
+    elif interpolate:
+        scalar, tensor = _interpolated_entry(tau)
+    else:
+        scalar, tensor = _grid_entry(_grid_index(tau))
+    if a_lens != 1.0:
+        scalar = _with_lensing(scalar, a_lens)
+    return scalar, tensor
+
+
+def _with_lensing(scalar: CMBSpectra, a_lens: float) -> CMBSpectra:
+    """``scalar`` with its (lensing) BB scaled by ``a_lens``."""
+    return CMBSpectra(scalar.ell, scalar.tt, scalar.ee, a_lens * scalar.bb, scalar.te, scalar.r, scalar.tau)
+
+
+@lru_cache(maxsize=1)
+def _tau_splines():
+    from scipy.interpolate import CubicSpline
+
+    data = _read_spectra_file()
+    # not-a-knot cubic splines along tau (axis 0) of the (35, 4, 301) arrays: every spectrum and
+    # multipole at once; C_ell itself, not ln C_ell (more accurate here, and TE changes sign)
+    return (CubicSpline(data["tau"], data["scalar_lensed"], axis=0),
+            CubicSpline(data["tau"], data["tensor_r1"], axis=0))
+
+
+def _interpolated_entry(tau: float) -> tuple[CMBSpectra, CMBSpectra]:
+    grid = tau_grid()
+    i = int(np.argmin(np.abs(grid - tau)))
+    if abs(grid[i] - tau) <= _TAU_MATCH:
+        return _grid_entry(i)  # the node itself, bit for bit
+    lo, hi = tau_range()
+    if not lo <= tau <= hi:
+        raise ConfigError(f"tau={tau:g} is outside the range of the shipped spectra ({lo:g}..{hi:g}); "
+                          f"pass camb=True to compute it with CAMB")
+    s_spline, t_spline = _tau_splines()
+    return _from_array(s_spline(tau), 0.0, tau), _from_array(t_spline(tau), 1.0, tau)
 
 
 @lru_cache(maxsize=64)
@@ -443,8 +551,10 @@ def load_spectra(
     *,
     camb: bool = False,
     cosmology: dict[str, Any] | None = None,
+    interpolate: bool = False,
+    a_lens: float = 1.0,
 ) -> CMBSpectra:
-    """Total CMB spectra ``scalar_lensed(tau) + r * tensor_r1(tau)``.
+    """Total CMB spectra ``scalar_lensed(tau) + r * tensor_r1(tau)``, the scalar BB times ``a_lens``.
 
     Parameters
     ----------
@@ -452,7 +562,7 @@ def load_spectra(
         Tensor-to-scalar ratio at ``k = 0.002 Mpc^-1`` (``>= 0``).
     tau : float, optional
         Optical depth; on :func:`tau_grid` unless ``camb`` or ``cosmology`` is given.
-    camb, cosmology
+    camb, cosmology, interpolate, a_lens
         As in :func:`scalar_tensor`.
 
     Returns
@@ -461,7 +571,7 @@ def load_spectra(
         ``C_ell`` in ``uK_CMB^2`` on ``ell = 0..300``.
     """
     r = _check_r(r)
-    scalar, tensor = scalar_tensor(tau, camb=camb, cosmology=cosmology)
+    scalar, tensor = scalar_tensor(tau, camb=camb, cosmology=cosmology, interpolate=interpolate, a_lens=a_lens)
     total = scalar.as_array() + r * tensor.as_array()
     return _from_array(total, r, scalar.tau)
 
@@ -516,7 +626,11 @@ __all__ = [
     "LMAX_STORE",
     "UNIT",
     "CMBSpectra",
+    "INTERPOLATION_RTOL",
+    "INTERPOLATION_RTOL_LOW",
+    "LOW_TAU",
     "camb_settings",
+    "check_a_lens",
     "compute_with_camb",
     "cosmology_description",
     "fiducial_cosmology",
@@ -526,4 +640,5 @@ __all__ = [
     "scalar_amplitude",
     "scalar_tensor",
     "tau_grid",
+    "tau_range",
 ]

@@ -9,8 +9,10 @@ from fgbias.seeds import stream
 from fgbias.sky.cmb import cmb_realization
 
 
-def white_noise_ensemble(nside: int, r: float, sigma: float, n_real: int, seed: int, tau: float = 0.1):
-    """``n_real`` maps (n_real, 2, npix) of the simulator's CMB (r, tau) plus white noise ``sigma`` uK.
+def white_noise_ensemble(nside: int, r: float, sigma: float, n_real: int, seed: int, tau: float = 0.1,
+                         a_lens: float = 1.0):
+    """``n_real`` maps (n_real, 2, npix) of the simulator's CMB (r, tau, lensing amplitude
+    ``a_lens``) plus white noise ``sigma`` uK.
 
     The CMB comes from :func:`fgbias.sky.cmb.cmb_realization` (the simulator's own generator and
     streams); the noise from the ``noise`` stream with an extra key, so it is independent of it.
@@ -19,7 +21,7 @@ def white_noise_ensemble(nside: int, r: float, sigma: float, n_real: int, seed: 
     maps = np.empty((n_real, 2, npix))
     for i in range(n_real):
         noise = sigma * stream(seed, "noise", i, "likelihood-test").standard_normal((2, npix))
-        maps[i] = cmb_realization(nside, r, seed, realization=i, tau=tau) + noise
+        maps[i] = cmb_realization(nside, r, seed, realization=i, tau=tau, a_lens=a_lens) + noise
     return maps
 
 

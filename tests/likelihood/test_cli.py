@@ -13,6 +13,7 @@ from fgbias.io import write_map
 from fgbias.likelihood import PixelLikelihood
 from fgbias.products import CMBCovariance, write_cmb_mean, write_covariance
 from fgbias.sky.mask import p06like_mask
+from fgbias.spectra import tau_grid
 
 from .helpers import diagonal_cov, white_noise_ensemble
 
@@ -65,9 +66,11 @@ def test_r_and_tau_outputs(tmp_path, capsys):
     code, io = _run(["likelihood", sep, "--param", "tau", "--r", "0.1", "--out", tmp_path / "tau"], capsys)
     assert code == 0, io.err
     header, grid = _read_csv(tmp_path / "tau" / "tau_grid.csv")
-    assert header == ["tau", "lnL", "posterior", "chi2_per_n"] and grid.shape[0] == 35
+    assert header == ["tau", "lnL", "posterior", "chi2_per_n"] and grid.shape[0] > 35
+    assert np.all(np.isin(np.round(tau_grid(), 9), np.round(grid[:, 0], 9)))  # the shipped grid, refined
     s = json.loads((tmp_path / "tau" / "tau_summary.json").read_text())
-    assert s["fixed"] == {"r": 0.1} and 0.03 < s["mean"] < 0.2
+    assert s["fixed"] == {"r": 0.1, "a_lens": 1.0} and 0.03 < s["mean"] < 0.2
+    assert s["grid"]["points_per_sigma"] >= 30 and s["a_lens"] == 1.0
 
 
 def test_tau_curve_gives_the_diagnostic_its_exact_chi2(tmp_path, capsys):
@@ -128,12 +131,16 @@ def _bad_cases(tmp_path):
         "nside mismatch": (dict(mask=np.ones(12 * 8**2)), [], "mask has 768 pixels"),
         "nan": (dict(cmb=nan), [], "non-finite"),
         "grid excludes": (dict(cmb=white_noise_ensemble(NSIDE, 2.0, SIGMA, 1, seed=22)[0]), ["--r-max", "0.05"], "not contained"),
-        "tau off grid": ({}, ["--tau", "0.123"], "tau=0.123 is not on the grid"),
+        # tau between the shipped values is interpolated (issue 21); beyond their range it is refused
+        "tau out of range": ({}, ["--tau", "0.25"], "--tau must be in 0.03..0.2"),
         "bad param": ({}, ["--param", "n_s"], "unknown --param"),
+        "negative a_lens": ({}, ["--a-lens", "-0.5"], "--a-lens must be a finite number >= 0"),
+        "nan a_lens": ({}, ["--a-lens", "nan"], "--a-lens must be a finite number >= 0"),
     }
 
 
-@pytest.mark.parametrize("case", ["wrong shape", "not symmetric", "nside mismatch", "nan", "grid excludes", "tau off grid", "bad param"])
+@pytest.mark.parametrize("case", ["wrong shape", "not symmetric", "nside mismatch", "nan", "grid excludes", "tau out of range",
+                                  "bad param", "negative a_lens", "nan a_lens"])
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, case):
     kwargs, extra, match = _bad_cases(tmp_path)[case]
     sep = _sepdir(tmp_path / "sep", **kwargs)
@@ -185,3 +192,36 @@ def test_exact_dense_flag_selects_the_dense_reference(tmp_path, capsys):
     assert out[True]["timing"]["method"] == "dense" and out[False]["timing"]["method"] == "low-rank"
     assert abs(out[False]["sigma"] / out[True]["sigma"] - 1) <= 0.01
     assert abs(out[False]["mean"] - out[True]["mean"]) <= 0.01 * out[True]["sigma"]
+
+
+def test_a_lens_defaults_to_the_simulation_and_is_recorded(tmp_path, capsys):
+    """Issue 21: ``--a-lens`` defaults to the lensing amplitude the separation's source
+    simulation recorded (``separation.json`` -> source -> ``config.resolved.toml``), else 1, and
+    the summary records the value and where it came from."""
+    from fgbias.config import case_from_dict, dump_toml, get_case
+
+    sep = _sepdir(tmp_path / "sep")
+    code, io = _run(["likelihood", sep, "--param", "r", "--out", tmp_path / "none"], capsys)
+    assert code == 0, io.err
+    s = json.loads((tmp_path / "none" / "r_summary.json").read_text())
+    assert s["a_lens"] == 1.0 and "default 1" in s["a_lens_from"] and s["inputs"]["a_lens"] == 1.0
+
+    data = get_case("1").model_dump()
+    data["simulation"]["cmb"]["a_lens"] = 0.3
+    (tmp_path / "sim").mkdir()
+    (tmp_path / "sim" / "config.resolved.toml").write_text(dump_toml(case_from_dict(data), extra={"r": 0.0}))
+    # a relative source, as fgbias separate records it, read from the separation's folder of work
+    (sep / "separation.json").write_text(json.dumps({"source": "sim", "provenance": {"cwd": str(tmp_path)}}))
+    code, io = _run(["likelihood", sep, "--param", "r", "--out", tmp_path / "sim03"], capsys)
+    assert code == 0, io.err
+    s = json.loads((tmp_path / "sim03" / "r_summary.json").read_text())
+    assert s["a_lens"] == 0.3 and s["fixed"] == {"tau": 0.1, "a_lens": 0.3}
+    assert "config.resolved.toml" in s["a_lens_from"]
+    ref = PixelLikelihood(white_noise_ensemble(NSIDE, 0.1, SIGMA, 1, seed=21)[0], diagonal_cov(NSIDE, SIGMA),
+                          p06like_mask(NSIDE), a_lens=0.3).r_curve().summary()
+    assert s["mean"] == pytest.approx(ref["mean"], rel=1e-9)
+    # the option wins over the record
+    code, io = _run(["likelihood", sep, "--param", "tau", "--a-lens", "1", "--out", tmp_path / "opt"], capsys)
+    assert code == 0, io.err
+    s = json.loads((tmp_path / "opt" / "tau_summary.json").read_text())
+    assert s["a_lens"] == 1.0 and s["a_lens_from"] == "--a-lens" and s["fixed"]["a_lens"] == 1.0

@@ -49,9 +49,12 @@ def test_harmonic_basis_reproduces_the_signal_covariance(geometry):
     low = (basis.y * basis.variances(ee, bb, w2)) @ basis.y.T
     ref = geo.covariance(lowrank._truncate(ee, l_cut, False), lowrank._truncate(bb, l_cut, False))
     assert np.max(np.abs(low - ref)) < 1e-10 * np.max(np.abs(ref))
-    # and the two halves add up to the whole
+    # and the two halves add up to the whole: the Wigner-route halves to round-off, the basis's
+    # half within its own round-off above (5e-13 of the peak on one BLAS: too close to 1e-12)
     high = geo.covariance(lowrank._truncate(ee, l_cut, True), lowrank._truncate(bb, l_cut, True))
-    assert np.allclose(low + high, geo.covariance(ee, bb), rtol=0, atol=1e-12 * np.max(np.abs(ref)))
+    whole = geo.covariance(ee, bb)
+    assert np.allclose(ref + high, whole, rtol=0, atol=1e-12 * np.max(np.abs(ref)))
+    assert np.allclose(low + high, whole, rtol=0, atol=np.max(np.abs(low - ref)) + 1e-12 * np.max(np.abs(ref)))
     assert lowrank.harmonic_basis(NSIDE, pix, l_cut) is basis  # cached per geometry
 
 
@@ -176,25 +179,31 @@ def test_default_tau_likelihood_matches_dense_within_the_issue_bounds(geometry, 
     cov = diagonal_cov(NSIDE, sigma)
     fast = PixelLikelihood(maps[0], cov, mask)
     dense = PixelLikelihood(maps[0], cov, mask, dense=True)
-    for cf, cd in zip(fast.tau_curves(maps, r=0.1), dense.tau_curves(maps, r=0.1)):
+    for k, (cf, cd) in enumerate(zip(fast.tau_curves(maps, r=0.1), dense.tau_curves(maps, r=0.1))):
         assert cd.timing["method"] == "dense"
         if sigma == SIGMAS[0]:  # the study's noise: the low-rank form passes its checks
             assert cf.timing["method"] == "low-rank"
             assert cf.timing["modes"] == lowrank.mode_count(cf.timing["l_cut"], cf.timing["l_cut_b"])
-        if cf.timing["method"] == "dense":  # a posterior too narrow for the grid to check on
+        if cf.timing["method"] == "dense":  # the residual failed its checks: the dense form
             assert np.array_equal(cf.lnl, cd.lnl)
             continue
         assert cf.timing["check_dlnl"] <= lowrank.CHECK_FRACTION * lowrank.DLNL_TOLERANCE
+        # the two grids are refined each about its own posterior (issue 21): the low-rank curve
+        # (its spline) at the dense curve's points of the 3-sigma range
         inside = _three_sigma(cd.lnl)
-        assert np.max(np.abs(cf.lnl - cd.lnl)[inside]) <= 0.01
+        assert inside.sum() >= 100
+        assert np.max(np.abs(cf._interpolant()(cd.values[inside]) - cd.lnl[inside])) <= 0.01
         sf, sd = cf.summary(), cd.summary()
+        assert sf["grid"]["points_per_sigma"] >= 30 and sd["grid"]["points_per_sigma"] >= 30
         assert abs(sf["sigma"] / sd["sigma"] - 1) <= 0.01
         assert abs(sf["mean"] - sd["mean"]) <= 0.01 * sd["sigma"]
-        at = np.isin(np.round(cd.values, 9), np.round(cf.timing["exact_at"], 9))
+        # exact (to round-off) at the fiducial tau and the residual's nodes, which are grid points
+        at = np.isin(np.round(cf.values, 12), np.round(cf.timing["exact_at"], 12))
         assert at.sum() == len(cf.timing["exact_at"]) >= 4
-        assert np.max(np.abs(cf.lnl - cd.lnl)[at]) < 1e-7
+        exact, quad = np.array([[v[0] for v in dense.log_likelihood(0.1, t, maps[k:k + 1])] for t in cf.values[at]]).T
+        assert np.max(np.abs(cf.lnl[at] - exact)) < 1e-7
         # the quadratic form (chi2) is corrected alike
-        assert np.max(np.abs(cf.quad - cd.quad)[at]) < 1e-6
+        assert np.max(np.abs(cf.quad[at] - quad)) < 1e-6
 
 
 def test_surface_uses_the_corrected_low_rank_r(geometry):
@@ -377,6 +386,7 @@ def test_quick_benchmark_runs_both_paths_side_by_side():
         err = out[f"{what}_error"]
         assert err["max_abs_dlnl_3sigma"] <= lowrank.DLNL_TOLERANCE and abs(err["sigma_rel_change"]) <= 0.01
     assert out["r_points"] >= 1000 and out["tau_points"] >= 35
+    assert out["r_points_per_sigma"] >= 30 and out["tau_points_per_sigma"] >= 30
 
 
 def test_basis_cache_is_bounded_in_bytes(geometry, monkeypatch):

@@ -90,7 +90,9 @@ def test_r_curves_share_the_factorization(setup):
     lik, maps, _ = setup
     many = lik.r_curves(maps[1:], tau=0.1)
     one = PixelLikelihood(maps[2], diagonal_cov(NSIDE, SIGMA), p06like_mask(NSIDE), dense=True).r_curve(many[1].values)
-    assert np.allclose(many[1].lnl, one.lnl, rtol=0, atol=1e-8)
+    # round-off of ln L (1e-8 near its peak, ~650) scales with |ln L|: at the grid's lowest r, next
+    # to where S + N stops being positive definite, ln L = -5e4 and the two differ by 1e-9
+    assert np.allclose(many[1].lnl, one.lnl, rtol=1e-12, atol=1e-8)
     assert many[0].timing["setup_reused"]
 
 
@@ -98,7 +100,9 @@ def test_tau_curve_matches_brute_force(setup):
     lik, maps, _ = setup
     taus = tau_grid()[10:20]
     curve = lik.tau_curve(r=0.1)
-    assert curve.values.size == 35
+    # the shipped values and a block about the posterior (issue 21)
+    assert curve.values.size > 35 and np.all(np.isin(np.round(tau_grid(), 9), np.round(curve.values, 9)))
+    assert curve.summary()["grid"]["points_per_sigma"] >= 30
     for tau in taus[::3]:
         k = int(np.argmin(np.abs(curve.values - tau)))
         assert abs(curve.lnl[k] - lik.log_likelihood(0.1, tau)[0][0]) < 1e-8
@@ -220,10 +224,12 @@ def test_asymmetric_or_misshapen_patch_covariance():
 
 def test_tau_off_the_grid_and_bad_grids(setup):
     lik, _, _ = setup
-    with pytest.raises(FgbiasError, match="tau=0.1234 is not on the grid"):
-        lik.r_curve(tau=0.1234)
-    with pytest.raises(FgbiasError, match="tau=0.25 is not on the grid"):
+    # between the shipped values the spectra are interpolated (issue 21), beyond them refused
+    assert lik.r_curve(tau=0.1234).fixed["tau"] == 0.1234
+    with pytest.raises(FgbiasError, match="tau=0.25 is outside the range of the shipped spectra"):
         lik.tau_curve([0.1, 0.25, 0.3])
+    with pytest.raises(FgbiasError, match="tau=0.01 is outside the range"):
+        lik.r_curve(tau=0.01)
     with pytest.raises(FgbiasError, match="not contained"):
         lik.tau_curve(tau_grid()[:5], r=0.1)  # 0.03..0.05 excludes the input tau = 0.1
     with pytest.raises(FgbiasError, match="not positive definite"):

@@ -145,7 +145,10 @@ def test_geometry_is_cached_and_reused(spectra):
     assert signal_geometry(8, pix[::-1]) is not g1  # another order is another vector
     many = list(g1.covariances([spectra, (spectra[0] * 2, spectra[1] * 2)]))
     assert np.allclose(many[1], 2 * many[0], rtol=1e-12)
-    assert np.allclose(many[0], g1.covariance(*spectra), rtol=1e-13, atol=1e-16)  # BLAS round-off
+    # BLAS round-off (one product for both spectra vs one for each): relative 1e-13, of the
+    # matrix's scale where entries cancel (an absolute 1e-16 was 7 float64 roundings of it)
+    one = g1.covariance(*spectra)
+    assert np.allclose(many[0], one, rtol=1e-13, atol=1e-13 * np.abs(one).max())
 
 
 def test_signal_covariance_is_positive_semidefinite(spectra):

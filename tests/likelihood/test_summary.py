@@ -10,10 +10,13 @@ from fgbias.errors import FgbiasError
 from fgbias.likelihood import LikelihoodCurve, LikelihoodSurface, bias_sigma
 
 
-def _gauss_curve(param, mu, sd, grid, prior_min=-np.inf, exact=False):
+def _gauss_curve(param, mu, sd, grid, prior_min=-np.inf, exact=False, resolved=None):
+    """A Gaussian ln L on ``grid``.  These tests check the summaries' arithmetic on the grids
+    given, some coarser than 30 points per sigma (the spline's accuracy there): the resolution
+    check is off unless ``resolved`` names the minimum (see test_coarse_grids_are_refused)."""
     f = lambda x: -0.5 * ((np.asarray(x) - mu) / sd) ** 2  # noqa: E731
     return LikelihoodCurve(param, grid, f(grid), np.zeros(grid.size), 100, {}, prior_min=prior_min,
-                           exact=f if exact else None)
+                           exact=f if exact else None, min_points_per_sigma=resolved)
 
 
 def test_gaussian_tau_curve_on_a_coarse_grid():
@@ -83,3 +86,37 @@ def test_surface_marginals_of_a_correlated_gaussian():
     assert abs(s["r"]["mean"] - mr) < 1e-4 and abs(s["r"]["sigma"] - sr) < 1e-4
     assert abs(s["tau"]["mean"] - mt) < 1e-5 and abs(s["tau"]["sigma"] - st) < 1e-5
     assert abs(s["correlation"] - rho) < 1e-3
+
+
+def test_coarse_grids_are_refused_and_the_resolution_is_reported():
+    """Issue 21: a summary states its grid's points per posterior sigma about the peak and, by
+    default, refuses fewer than 30 (the LiteBIRD-class r posterior, sigma 4e-4, on the historical
+    grid of step 5e-4; the tau posterior, sigma 0.002, on the shipped step 0.005)."""
+    from fgbias.likelihood.summary import MIN_POINTS_PER_SIGMA
+
+    assert MIN_POINTS_PER_SIGMA == 30
+    old_r = np.concatenate([np.linspace(-0.002, 0, 50, endpoint=False), np.linspace(0, 0.5, 1001)])
+    with pytest.raises(FgbiasError, match="points per posterior sigma"):
+        _gauss_curve("r", 0.001, 4e-4, old_r, prior_min=0.0, exact=True, resolved=30.0).summary()
+    with pytest.raises(FgbiasError, match="points per posterior sigma"):
+        LikelihoodCurve("tau", np.linspace(0.03, 0.2, 35), -0.5 * ((np.linspace(0.03, 0.2, 35) - 0.1) / 0.002) ** 2,
+                        np.zeros(35), 100, {}).summary()  # the default refuses
+    # the same posteriors on grids with a dense block about the peak: accepted, and exact
+    block = np.linspace(0.0, 0.004, 801)  # 5e-6 apart: 80 per sigma (40 for the one-sided posterior below)
+    fine_r = np.union1d(old_r, block)
+    c = _gauss_curve("r", 0.001, 4e-4, fine_r, prior_min=0.0, exact=True, resolved=30.0)
+    s = c.summary()
+    ref = stats.truncnorm((0 - 0.001) / 4e-4, np.inf, loc=0.001, scale=4e-4)
+    assert s["grid"]["points_per_sigma"] >= 30 and s["grid"]["min_points_per_sigma"] == 30
+    assert abs(s["mean"] - ref.mean()) < 1e-3 * ref.std() and abs(s["sigma"] / ref.std() - 1) < 1e-3
+    assert abs(s["detection_sigma"] - 2.5) < 1e-4
+    # r at the edge: the window starts at 0 and sigma is the one-sided posterior's width
+    s0 = _gauss_curve("r", -2e-4, 4e-4, fine_r, prior_min=0.0, exact=True, resolved=30.0).summary()
+    ref0 = stats.truncnorm((0 + 2e-4) / 4e-4, np.inf, loc=-2e-4, scale=4e-4)
+    assert s0["grid"]["resolution_window"][0] == 0.0 and abs(s0["sigma"] / ref0.std() - 1) < 1e-3
+    # refinement: a block that brings the coarse grid to >= 30 points per sigma
+    coarse = _gauss_curve("r", 0.001, 4e-4, old_r, prior_min=0.0, exact=True)
+    new = coarse.refinement(40.0, 6.0)
+    refined = _gauss_curve("r", 0.001, 4e-4, np.union1d(old_r, new), prior_min=0.0, exact=True, resolved=30.0)
+    assert refined.summary()["grid"]["points_per_sigma"] >= 30
+    assert refined.refinement(40.0, 6.0).size == 0

@@ -40,7 +40,7 @@ def mixing_default(nu: np.ndarray, theta: np.ndarray, fixed: dict) -> np.ndarray
     return np.stack([cmb, sync, dust], axis=-1)
 
 
-def brute_force(nu, d, sigma, priors, fixed, n=401, mixing=mixing_default, volume_power=1.0):
+def brute_force(nu, d, sigma, priors, fixed, n=401, mixing=mixing_default, volume_power=1.0, box=None):
     """Posterior moments of one unit on a dense grid.
 
     ``volume_power`` is the power ``c`` of ``|M|^(-c/2)`` left by integrating out the amplitudes:
@@ -53,8 +53,12 @@ def brute_force(nu, d, sigma, priors, fixed, n=401, mixing=mixing_default, volum
     priors : list of (mean, sigma, lo, hi), one per free parameter
     fixed : dict, see :func:`mixing_default`
     n : nodes per axis on [lo, hi]
+    box : list of (lo, hi), optional
+        Integrate over this box instead of the prior support (a narrow posterior's region; the
+        prior keeps its normalization over the support, and the moments are right wherever the
+        posterior mass outside the box is negligible).
     """
-    axes = [np.linspace(lo, hi, n) for _, _, lo, hi in priors]
+    axes = [np.linspace(lo, hi, n) for _, _, lo, hi in priors] if box is None else [np.linspace(a, b, n) for a, b in box]
     mesh = np.meshgrid(*axes, indexing="ij")
     th = np.stack([m.ravel() for m in mesh], axis=-1)
     A = mixing(nu, th, fixed)

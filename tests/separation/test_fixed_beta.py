@@ -72,11 +72,17 @@ def test_fixed_beta_is_gls(geometry, noise_maps):
             assert np.max(np.abs(off)) < 1e-12 * var.max()
     # posterior mean chi2 = chi2_min + K per element (K = 3 amplitudes); the expected value of
     # the sum over a unit is its number of data values
+    # chi2_min = d^T N^-1 d - b^T x cancels terms of size d^T N^-1 d (up to 1e6 here): rounding
+    # scales with that (measured 7e-16 of it, up to 9e-11 of chi2), so 1e-14 of it is allowed too
     per_unit = res.unit_maps(res.chi2)  # (n_fields, npix)
+    d, s = obs.in_rj()
+    wd2 = np.sum((d / s) ** 2, axis=0)  # (2, npix)
     if res.geometry.qu_common and res.geometry.per_pixel:
-        np.testing.assert_allclose(per_unit[0], chi2.sum(axis=0) + 6, rtol=1e-9)
+        want = chi2.sum(axis=0) + 6
+        np.testing.assert_array_less(np.abs(per_unit[0] - want), 1e-9 * want + 1e-14 * wd2.sum(axis=0))
     elif res.geometry.per_pixel:
-        np.testing.assert_allclose(per_unit, chi2 + 3, rtol=1e-9)
+        want = chi2 + 3
+        np.testing.assert_array_less(np.abs(per_unit - want), 1e-9 * want + 1e-14 * wd2)
     assert res.samples is None
 
 
@@ -93,10 +99,14 @@ def test_fixed_beta_evidence():
             M = A.T @ (w[:, None] * A)
             b = A.T @ (w * d[:, st, p])
             x = np.linalg.solve(M, b)
-            c2 = np.sum(w * d[:, st, p] ** 2) - b @ x
+            wd2 = np.sum(w * d[:, st, p] ** 2)
+            c2 = wd2 - b @ x
             ln_z = (-0.5 * c2 - 0.5 * np.linalg.slogdet(M)[1] + 0.5 * (3 - 7) * np.log(2 * np.pi)
                     + 0.5 * np.sum(np.log(w)))
-            assert abs(res.log_evidence[st * 12 + p] - ln_z) < 1e-9
+            # chi2_min = d^T N^-1 d - b^T x cancels terms of size d^T N^-1 d (up to 1e7 here, for
+            # ln Z ~ -5e3): rounding scales with that, not with ln Z (measured <= 4e-16 of it on
+            # two CPUs, up to 3e-9 in ln Z); 1e-14 of it is 50 float64 roundings
+            assert abs(res.log_evidence[st * 12 + p] - ln_z) < 1e-14 * (wd2 + abs(ln_z))
 
 
 def test_fixed_beta_gibbs_draws_are_gls():

@@ -114,7 +114,10 @@ def test_conditional_equals_numpy(k, p, pw):
                 b = A.T @ (wv * d[iu, ip])
                 x = np.linalg.solve(M, b)
                 cov = np.linalg.solve(M, np.eye(k))
-                np.testing.assert_allclose(cond.cmb_mean()[iu, ig, ip], x[-1], rtol=1e-11)
+                # rounding of the mean scales with its posterior sd, not with the mean itself
+                # (some means are 0.002 sd here): rtol 1e-11, and 1e-11 sd where it is near 0
+                np.testing.assert_allclose(cond.cmb_mean()[iu, ig, ip], x[-1], rtol=1e-11,
+                                           atol=1e-11 * np.sqrt(cov[-1, -1]))
                 np.testing.assert_allclose(np.broadcast_to(cond.cmb_var(), (u, g, p))[iu, ig, ip], cov[-1, -1], rtol=1e-11)
                 chi2 = np.sum(wv * d[iu, ip] ** 2) - b @ x
                 ref = (-0.5 * chi2 - 0.5 * np.linalg.slogdet(M)[1] + 0.5 * (k - c) * np.log(2 * np.pi)
@@ -139,7 +142,10 @@ def test_tensor_outer_product_path():
     fast = linalg.Conditional([a, b, f], wT, wdT, dwd, slw, rank=2)
     full = [np.broadcast_to(x, (u, n0, n1, c)).reshape(u, n0 * n1, c) for x in (a, b)] + [f]
     slow = linalg.Conditional(full, wT, wdT, dwd, slw, rank=1)
-    np.testing.assert_allclose(fast.cmb_mean().reshape(u, -1, p), slow.cmb_mean(), rtol=1e-12)
+    # the means' rounding scales with their sd (one mean is 8e-4 sd): 1e-12 sd where they are near 0
+    sd = np.sqrt(np.broadcast_to(slow.cmb_var(), slow.cmb_mean().shape))
+    np.testing.assert_array_less(np.abs(fast.cmb_mean().reshape(u, -1, p) - slow.cmb_mean()),
+                                 1e-12 * (np.abs(slow.cmb_mean()) + sd))
     np.testing.assert_allclose(fast.log_like_elements().reshape(u, -1, p), slow.log_like_elements(), rtol=1e-12)
 
 

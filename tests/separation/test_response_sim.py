@@ -122,7 +122,9 @@ def test_antithetic_pairs_are_the_mean_of_plus_and_minus_draws():
     for sign in (1.0, -1.0):
         d = UnitData.build(ref + sign * n, w)
         by_hand.append(response_covariance(res.model, d, run_exact(res.model, d, res.posterior.settings))[1])
-    np.testing.assert_allclose(pair, 0.5 * (by_hand[0] + by_hand[1]), rtol=1e-12, atol=1e-14 * np.abs(pair).max())
+    # batched vs one by one: rounding relative to the matrix's scale, 1e-12 of it also where entries
+    # cancel (measured 1e-13 of it; the former 1e-14 left a 4x margin on one BLAS)
+    np.testing.assert_allclose(pair, 0.5 * (by_hand[0] + by_hand[1]), rtol=1e-12, atol=1e-12 * np.abs(pair).max())
     # the two halves differ (the odd part is not zero), so the pair is not one draw twice
     assert not np.allclose(by_hand[0], by_hand[1])
     with pytest.raises(ValueError, match="even"):

@@ -146,3 +146,45 @@ def test_seeds_and_realizations() -> None:
         # independent Gaussian fields: correlation ~ N(0, 1/sqrt(dof)); 0.5 is far out
         assert abs(np.corrcoef(a.ravel(), other.ravel())[0, 1]) < 0.5
         assert not np.array_equal(a, other)
+
+
+def test_lensing_amplitude_scales_the_scalar_b_modes_only() -> None:
+    """Issue 21: ``a_lens`` multiplies the lensed scalar BB the skies are drawn from, E unchanged.
+
+    The normal deviates do not depend on it, so with one seed the maps obey exactly
+    ``m(a) = m(0) + sqrt(a) [m(1) - m(0)]`` (the synthesis is linear and ``m(0)`` is the E part).
+    Over an ensemble the B part ``m(a) - m(0)`` has the pseudo-spectrum ``a C_l^BB w_l^2`` at
+    ``ell <= Nside`` (chi^2 as in the tests above).  (The BB pseudo-spectrum of the full maps would
+    not do at Nside 8: the pixelization's E-to-B leakage there is of the size of the lensing BB.)
+    """
+    nside = 8
+    m1, m03, m0 = (cmb_realization(nside, 0.0, 5, a_lens=a) for a in (1.0, 0.3, 0.0))
+    np.testing.assert_allclose(m03, m0 + np.sqrt(0.3) * (m1 - m0), rtol=0, atol=1e-12 * np.abs(m1).max())
+    # tensors are not scaled: at r > 0 the difference of two lensing amplitudes is the lensing B alone
+    t1, t0 = (cmb_realization(nside, 0.1, 5, a_lens=a) for a in (1.0, 0.0))
+    np.testing.assert_allclose(t1 - t0, m1 - m0, rtol=0, atol=1e-12 * np.abs(m1).max())
+    zero = np.zeros(12 * nside**2)
+    b_part = [cmb_realization(nside, 0.0, 100 + i, a_lens=0.3) - cmb_realization(nside, 0.0, 100 + i, a_lens=0.0)
+              for i in range(NSEED)]
+    mean_bb = np.mean([hp.anafast([zero, *b], lmax=2 * nside)[2] for b in b_part], axis=0)
+    _, wp = pixel_window(nside, 2 * nside)
+    model = 0.3 * scalar_tensor(0.1)[0].bb[: 2 * nside + 1] * wp**2
+    chi2, dof, p = _chi2(mean_bb, model, 2, nside)
+    assert p > P_MIN, (chi2, dof, p)  # measured: chi2 = 10.5 for 7 dof, p = 0.16
+    assert abs(np.mean(mean_bb[2:nside + 1] / model[2:nside + 1]) - 1) < 0.1
+    from fgbias.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="A_lens must be a finite number >= 0"):
+        cmb_realization(nside, 0.0, 5, a_lens=-1.0)
+
+
+def test_simulate_draws_the_case_lensing_amplitude() -> None:
+    """``simulation.cmb.a_lens`` of the case reaches the CMB of ``simulate``."""
+    from fgbias.config import case_from_dict, get_case
+    from fgbias.sky.simulate import simulate
+
+    data = get_case("1").model_dump()
+    data["simulation"]["cmb"]["a_lens"] = 0.3
+    sky = simulate(case_from_dict(data), r=0.0, seed=3, nside=4)
+    np.testing.assert_array_equal(sky.cmb, cmb_realization(4, 0.0, 3, tau=0.1, a_lens=0.3))
+    assert sky.observation.meta["a_lens"] == 0.3

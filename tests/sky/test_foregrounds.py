@@ -100,19 +100,20 @@ def test_testD_free_free(templates, ref) -> None:
         np.testing.assert_allclose(cos, 1.0, atol=1e-10)
 
 
-def test_testD_free_free_against_pysm_100ghz(shared_dir) -> None:
+def test_testD_free_free_against_pysm_100ghz(pysm2) -> None:
     # at Nside 64, the shipped resolution, 1% of the PySM free-free intensity at 100 GHz
-    i100 = hp.read_map(str(shared_dir / "data" / "pysm2" / "check4freef_100p0_64.fits"), field=0, dtype=np.float64)
+    # (shared/data/pysm2/check4freef_100p0_64.fits, field I: conftest ``pysm2``)
+    i100 = pysm2("check4freef_100p0", "I")[0]
     models = build_foregrounds(get_case("D").simulation, real_templates(64), 64)
     ff = next(m for m in models if m.name == "freefree")
     # float32 maps and an index reproduced to 4e-8 (test_sed): 1e-6
     np.testing.assert_allclose(np.hypot(*ff.get_emission(100.0)), 0.01 * i100, rtol=1e-6)
 
 
-def test_testE_spinning_dust(templates, ref, shared_dir) -> None:
+def test_testE_spinning_dust(templates, ref, test_data) -> None:
     sky = simulate(get_case("E"), 0.0, 0, nside=NSIDE)
     ame = _truth_rj(sky, "spinning_dust", ref)
-    table = np.loadtxt(shared_dir / "data" / "pysm2" / "emissivity.txt")
+    table = np.loadtxt(test_data / "spdust2_emissivity.txt")  # shared/data/pysm2/emissivity.txt
     lnj = lambda nu: np.interp(np.log(nu), np.log(table[:, 0]), np.log(table[:, 1]))  # noqa: E731
     for nu in ame:
         scale = np.exp(lnj(nu) - lnj(30.0)) * (30.0 / nu) ** 2  # T_RJ ∝ j_nu / nu^2

@@ -1,4 +1,5 @@
-"""Foreground templates: the shipped Nside-64 maps against the PySM 2 maps they come from.
+"""Foreground templates: the shipped Nside-64 maps against the PySM 2 maps they come from
+(``shared/data/pysm2``, kept in ``tests/data/pysm2_nside64.npz``: conftest ``pysm2``).
 
 The shipped file is float32 (as are the PySM inputs), so "equal" means equal to float32
 rounding: 2^-24 = 6e-8 relative per value; the tolerances below allow a few such roundings.
@@ -20,14 +21,9 @@ from fgbias.sky.templates import COLUMNS, gaussian_qu, gaussian_templates, real_
 F32 = 1e-6  # a few float32 roundings (6e-8 each) of values of order 1..10
 
 
-def _pysm(shared_dir, name: str) -> np.ndarray:
-    path = shared_dir / "data" / "pysm2" / f"{name}_64.fits"
-    return np.asarray(hp.read_map(str(path), field=(0, 1, 2), dtype=np.float64))
-
-
-def _beta_from_pysm(shared_dir) -> np.ndarray:
-    s30, s100 = _pysm(shared_dir, "check2synch_30p0"), _pysm(shared_dir, "check2synch_100p0")
-    return np.log(np.hypot(s100[1], s100[2]) / np.hypot(s30[1], s30[2])) / np.log(100.0 / 30.0)
+def _beta_from_pysm(pysm2) -> np.ndarray:
+    s30, s100 = pysm2("check2synch_30p0", "QU"), pysm2("check2synch_100p0", "QU")
+    return np.log(np.hypot(*s100) / np.hypot(*s30)) / np.log(100.0 / 30.0)
 
 
 def test_shipped_file_states_units() -> None:
@@ -42,8 +38,8 @@ def test_shipped_file_states_units() -> None:
     assert all(unit[n] == "uK_RJ" for n in COLUMNS if n != "SYNC_BETA_MODEL4")
 
 
-def test_model4_beta_recovered_from_pysm(shared_dir) -> None:
-    beta = _beta_from_pysm(shared_dir)
+def test_model4_beta_recovered_from_pysm(pysm2) -> None:
+    beta = _beta_from_pysm(pysm2)
     np.testing.assert_allclose(shipped("SYNC_BETA_MODEL4", 64), beta, atol=F32)
 
 
@@ -69,30 +65,30 @@ def test_downgrade_is_subpixel_mean() -> None:
     np.testing.assert_allclose(lo, hi[children].mean(axis=1), rtol=1e-12, atol=1e-12 * np.abs(hi).max())
 
 
-def test_intensity_templates_are_the_pysm_maps(shared_dir) -> None:
-    dust = _pysm(shared_dir, "check1therm_353p0")
+def test_intensity_templates_are_the_pysm_maps(pysm2) -> None:
+    dust = pysm2("check1therm_353p0", "IQU")
     for col, k in (("DUST_I353", 0), ("DUST_Q353", 1), ("DUST_U353", 2)):
         np.testing.assert_array_equal(shipped(col, 64), dust[k])
-    np.testing.assert_array_equal(shipped("FREEFREE_I30", 64), _pysm(shared_dir, "check4freef_30p0")[0])
-    np.testing.assert_array_equal(shipped("AME_I30", 64), _pysm(shared_dir, "check3spinn_30p0")[0])
+    np.testing.assert_array_equal(shipped("FREEFREE_I30", 64), pysm2("check4freef_30p0", "I")[0])
+    np.testing.assert_array_equal(shipped("AME_I30", 64), pysm2("check3spinn_30p0", "I")[0])
 
 
-def test_test2_synchrotron_equals_pysm_at_100ghz(shared_dir) -> None:
+def test_test2_synchrotron_equals_pysm_at_100ghz(pysm2) -> None:
     """Test 2's synchrotron at 100 GHz, built at Nside 64 from the shipped 23 GHz template and the
     model-4 index, reproduces PySM's s1 map at 100 GHz: this validates the template derivation
     (scaling 30 -> 23 GHz and back up to 100 GHz is only consistent if the index is right)."""
-    s100 = _pysm(shared_dir, "check2synch_100p0")
+    s100 = pysm2("check2synch_100p0", "QU")
     t = real_templates(64)
-    ref_scale = np.abs(s100[1:]).max()
+    ref_scale = np.abs(s100).max()
     direct = t.sync_qu * (100.0 / 23.0) ** t.sync_beta
     # float32 template and index: relative error ~ (1 + |ln(100/23) beta|) 6e-8 < 1e-6; 1e-5 margin
-    np.testing.assert_allclose(direct, s100[1:], rtol=1e-5, atol=1e-6 * ref_scale)
+    np.testing.assert_allclose(direct, s100, rtol=1e-5, atol=1e-6 * ref_scale)
     models = build_foregrounds(get_case("2").simulation, t, 64)
     sync = next(m for m in models if isinstance(m, Synchrotron))
-    np.testing.assert_allclose(sync.get_emission(100.0), s100[1:], rtol=1e-5, atol=1e-6 * ref_scale)
+    np.testing.assert_allclose(sync.get_emission(100.0), s100, rtol=1e-5, atol=1e-6 * ref_scale)
     # and at 30 GHz, the map the 23 GHz template was derived from
-    s30 = _pysm(shared_dir, "check2synch_30p0")
-    np.testing.assert_allclose(sync.get_emission(30.0), s30[1:], rtol=1e-5, atol=1e-6 * np.abs(s30[1:]).max())
+    s30 = pysm2("check2synch_30p0", "QU")
+    np.testing.assert_allclose(sync.get_emission(30.0), s30, rtol=1e-5, atol=1e-6 * np.abs(s30).max())
 
 
 def test_gaussian_field_spectrum() -> None:

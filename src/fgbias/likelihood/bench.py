@@ -10,8 +10,9 @@ separations) map with diagonal N:
 ``r_curve_s``               a full r likelihood (>= 1000 points, setup and summary included;
                             target <= 2 s), ``dense.r_curve_s`` the dense one, ``r_ratio`` their
                             ratio (dense / low-rank);
-``tau_curve_s``             the tau likelihood on the 35 shipped values (target <= 3 s), with
-                            ``dense.tau_curve_s`` and ``tau_ratio``;
+``tau_curve_s``             the tau likelihood on the 35 shipped values refined to >= 30 points
+                            per posterior sigma (issue 21; target <= 3 s set before the
+                            refinement), with ``dense.tau_curve_s`` and ``tau_ratio``;
 ``*_curve_again_s``         the same low-rank curve again, on a new instance in the same process:
                             the first call pages its n x n matrices in, which on the reference VM
                             (whose free memory goes back to its host) costs up to 0.7 s per
@@ -67,13 +68,18 @@ def _problem(nside: int, seed: int = 2024, noise: float = NOISE_UK):
 
 
 def _errors(fast, dense) -> dict:
-    """Max |Delta ln L| over the dense curve's 3-sigma range, sigma ratio, mean shift."""
+    """Max |Delta ln L| over the dense curve's 3-sigma range, sigma ratio, mean shift.
+
+    r: both exact functions at the dense curve's grid points there.  tau: the two curves are on
+    grids refined each about its own posterior (issue 21), so the points the grids share (the
+    shipped values) and the low-rank curve's interpolant at the dense curve's points are compared.
+    """
     inside = dense.lnl >= np.max(dense.lnl) - 4.5
     if dense.param == "r":
         v = dense.values[inside & (dense.values >= 0)]
         dl = float(np.max(np.abs(fast.exact(v) - dense.exact(v))))
     else:
-        dl = float(np.max(np.abs(fast.lnl - dense.lnl)[inside]))
+        dl = float(np.max(np.abs(fast._interpolant()(dense.values[inside]) - dense.lnl[inside])))
     sf, sd = fast.summary(), dense.summary()
     return {"max_abs_dlnl_3sigma": dl, "sigma_rel_change": float(sf["sigma"] / sd["sigma"] - 1),
             "mean_shift_sigma": float((sf["mean"] - sd["mean"]) / sd["sigma"])}
@@ -127,7 +133,9 @@ def run(quick: bool = False) -> dict:
         out["dense"][f"{what}_curve_s"] = float(td)
         out[f"{what}_ratio"] = float(td / tf)
         out[f"{what}_error"] = _errors(cf, cd)
-        out[f"{what}_summary"] = {k: cf.summary()[k] for k in ("mean", "sigma", "ml")}
+        sf = cf.summary()
+        out[f"{what}_summary"] = {k: sf[k] for k in ("mean", "sigma", "ml")}
+        out[f"{what}_points_per_sigma"] = float(sf["grid"]["points_per_sigma"])
     out["load_average_1min_end"] = float(os.getloadavg()[0])
     out.update(target_r_curve_s=TARGET_R_CURVE_S, target_tau_curve_s=TARGET_TAU_CURVE_S,
                r_curve_within_target=bool(out["r_curve_s"] <= TARGET_R_CURVE_S),

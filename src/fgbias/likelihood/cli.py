@@ -9,12 +9,23 @@ uK_CMB^2, with its block structure; see :mod:`fgbias.separation.handoff`) and ``
 ``DIR/<param>_grid.csv``
     the grid: value(s), ``lnL`` (natural log, constant included), the normalized posterior
     density (flat prior, r >= 0) and, for r and tau, ``chi2_per_n = m^T (S + N)^-1 m / n`` at
-    each point; ``<param>`` is ``r``, ``tau`` or ``r_tau``;
+    each point; ``<param>`` is ``r``, ``tau`` or ``r_tau``.  The r and tau grids are the coarse
+    grid (r: 0..0.5 in 1001 points, extended as needed, or ``--r-max``/``--points``; tau: the 35
+    shipped values) with a dense block about the posterior, so that it has at least 30 points
+    per posterior sigma (:mod:`fgbias.likelihood.summary`, "Resolution"): the points are not
+    evenly spaced;
 ``DIR/<param>_summary.json``
-    mean, sigma, 95% upper limit (r), maximum likelihood, intervals, the grid, timings and
+    mean, sigma, 95% upper limit (r), maximum likelihood, intervals, the grid (with its
+    ``points_per_sigma``), ``a_lens`` and where it came from (``a_lens_from``), timings and
     provenance;
 ``DIR/<param>_likelihood.png``
     the curve (or the 2-D contours with marginals).
+
+``--a-lens`` (issue 21) is the lensing amplitude of the signal covariance (the lensed scalar BB
+times A_lens; 1 = no delensing).  By default it is the one the CMB was simulated with: the
+separation's ``separation.json`` names its source folder, whose ``config.resolved.toml`` holds
+``simulation.cmb.a_lens`` (a simulation written before the option existed has none: 1); a
+source that is not a simulation folder, or is gone, gives 1, and the summary says which.
 """
 
 from __future__ import annotations
@@ -88,6 +99,47 @@ def _choose_noise(sepdir: Path, noise: str | None, default: str) -> tuple[str, s
                         f"is used as N (as --noise marginal)")
 
 
+def simulation_a_lens(sepdir: Path) -> tuple[float, str]:
+    """The lensing amplitude the separation's CMB was simulated with, and where it was read.
+
+    ``SEPDIR/separation.json`` names the source (a relative name is taken from the separation's
+    working folder, ``provenance.cwd``); its ``config.resolved.toml`` holds
+    ``simulation.cmb.a_lens``.  Returns ``(1.0, why)`` where there is no such record.
+    """
+    import json
+
+    sepdir = Path(sepdir)
+    try:
+        meta = json.loads((sepdir / "separation.json").read_text())
+    except (OSError, ValueError):
+        return 1.0, f"default 1 ({sepdir} has no readable separation.json)"
+    source = meta.get("source") if isinstance(meta, dict) else None
+    if not isinstance(source, str) or not source:
+        return 1.0, "default 1 (separation.json names no source)"
+    src = Path(source)
+    cwd = (meta.get("provenance") or {}).get("cwd") if isinstance(meta.get("provenance"), dict) else None
+    if not src.is_absolute() and cwd:
+        src = Path(cwd) / src
+    return source_a_lens(src)
+
+
+def source_a_lens(source: Path) -> tuple[float, str]:
+    """``simulation.cmb.a_lens`` of a simulation folder's ``config.resolved.toml`` and where it
+    was read; ``(1.0, why)`` for a folder without one (a data TOML, a moved folder)."""
+    from fgbias.config import load_toml
+    from fgbias.spectra import check_a_lens
+
+    src = Path(source)
+    cfg = src / "config.resolved.toml"
+    if not cfg.is_file():
+        return 1.0, f"default 1 (the source {src} is not a simulation folder with config.resolved.toml)"
+    data = load_toml(cfg)
+    cmb = data.get("simulation", {}).get("cmb", {}) if isinstance(data.get("simulation"), dict) else {}
+    if not isinstance(cmb, dict) or "a_lens" not in cmb:
+        return 1.0, f"{cfg} (no simulation.cmb.a_lens: simulated with 1)"
+    return check_a_lens(cmb["a_lens"], f"simulation.cmb.a_lens of {cfg}"), f"{cfg} (simulation.cmb.a_lens)"
+
+
 def _write_csv(path: Path, header: list[str], columns: list[np.ndarray], comment: str) -> None:
     with open(path, "w", newline="") as fh:
         fh.write(f"# {comment}\n")
@@ -119,25 +171,33 @@ def run_likelihood(
     overwrite: bool = False,
     noise: str | None = None,
     dense: bool = False,
+    a_lens: float | None = None,
 ) -> dict:
     """The work behind ``fgbias likelihood``; returns the summary written to ``*_summary.json``.
 
     ``noise`` names the hand-off (:mod:`fgbias.separation.handoff`): which of the separation's
     covariances of the CMB map is used as ``N`` (default :data:`DEFAULT_HANDOFF`).
     ``dense=True`` (``--exact-dense``) uses the dense exact forms instead of the low-rank ones
-    (:mod:`fgbias.likelihood.lowrank`), the reference they are tested against.
+    (:mod:`fgbias.likelihood.lowrank`), the reference they are tested against.  ``a_lens``
+    (``--a-lens``): lensing amplitude of ``S``; None takes the simulation's
+    (:func:`simulation_a_lens`).
     """
     from fgbias.atomic import atomic_directory, check_output
     from fgbias.separation.handoff import DEFAULT_HANDOFF, check_handoff_name
     from fgbias.io import provenance, write_json
     from fgbias.likelihood.pixlike import PixelLikelihood, default_r_grid
     from fgbias.likelihood.plot import plot_curve, plot_surface
+    from fgbias.spectra import check_a_lens, tau_range
 
     param = param.replace(" ", "")
     if param not in PARAMS:
         raise ConfigError(f"unknown --param {param!r}: choose r, tau or r,tau")
-    if not (math.isfinite(tau) and 0 < tau < 1):
-        raise ConfigError(f"--tau must be in (0, 1), got {tau}")
+    lo, hi = tau_range()
+    if not (math.isfinite(tau) and lo <= tau <= hi):
+        raise ConfigError(f"--tau must be in {lo:g}..{hi:g} (the shipped spectra, interpolated between their "
+                          f"values), got {tau}")
+    if a_lens is not None:
+        a_lens = check_a_lens(a_lens, "--a-lens")
     if not (math.isfinite(r) and r >= 0):
         raise ConfigError(f"--r must be finite and >= 0, got {r}")
     if int(points) < 3:
@@ -148,21 +208,25 @@ def run_likelihood(
     noise, fallback = _choose_noise(Path(sepdir), noise, DEFAULT_HANDOFF)
     # the output folder before any reading: --out SEPDIR --overwrite must not destroy the input
     check_output(Path(out), overwrite, inputs=(Path(sepdir), mask))
+    if a_lens is None:
+        a_lens, a_lens_from = simulation_a_lens(Path(sepdir))
+    else:
+        a_lens_from = "--a-lens"
 
     cmb, cov, mk, mpath = _read_inputs(Path(sepdir), mask, noise)
-    lik = PixelLikelihood(cmb, cov, mk, regularization=regularization, dense=dense)
+    lik = PixelLikelihood(cmb, cov, mk, regularization=regularization, dense=dense, a_lens=a_lens)
     tag = param.replace(",", "_")
     inputs = {"sepdir": str(Path(sepdir).resolve()), "mask": str(Path(mpath).resolve()),
               "noise": noise, "covariance_kind": cov.kind, "n_pixels": int(lik.pixels.size), "n": int(lik.n),
               "nside": int(lik.nside), "regularization_uK2": float(regularization),
-              "exact_dense": bool(dense)}
+              "exact_dense": bool(dense), "a_lens": float(a_lens)}
 
     if param == "r":
         curve = lik.r_curve(r_grid, tau=tau, points=points)
         summary = curve.summary()
         post = curve.posterior()
         cols, header = [curve.values, curve.lnl, post, curve.quad / curve.n], ["r", "lnL", "posterior", "chi2_per_n"]
-        comment = (f"r likelihood at fixed tau = {tau:g}; r dimensionless; lnL natural log (constant -n/2 ln 2pi "
+        comment = (f"r likelihood at fixed tau = {tau:g}, A_lens = {a_lens:g}; r dimensionless; lnL natural log (constant -n/2 ln 2pi "
                    f"included, maps in uK_CMB); posterior density per unit r, flat prior r >= 0 (0 below); "
                    f"chi2_per_n = m^T (S + N)^-1 m / n")
     elif param == "tau":
@@ -170,7 +234,7 @@ def run_likelihood(
         summary = curve.summary()
         post = curve.posterior()
         cols, header = [curve.values, curve.lnl, post, curve.quad / curve.n], ["tau", "lnL", "posterior", "chi2_per_n"]
-        comment = (f"tau likelihood at fixed r = {r:g}, A_s exp(-2 tau) fixed; tau dimensionless; lnL natural log; "
+        comment = (f"tau likelihood at fixed r = {r:g}, A_s exp(-2 tau) fixed, A_lens = {a_lens:g}; tau dimensionless; lnL natural log; "
                    f"posterior density per unit tau (flat prior on the grid); chi2_per_n = m^T (S + N)^-1 m / n")
     else:
         surf = lik.r_tau_surface(r_grid=None if r_grid is None else r_grid[r_grid >= 0])
@@ -178,7 +242,9 @@ def run_likelihood(
         post = surf.posterior()
         rr, tt = np.meshgrid(surf.r, surf.tau)
         cols, header = [rr.ravel(), tt.ravel(), surf.lnl.ravel(), post.ravel()], ["r", "tau", "lnL", "posterior"]
-        comment = "2-D (r, tau) likelihood; lnL natural log; posterior density per unit r per unit tau (flat prior, r >= 0)"
+        comment = f"2-D (r, tau) likelihood, A_lens = {a_lens:g}; lnL natural log; posterior density per unit r per unit tau (flat prior, r >= 0)"
+    summary["a_lens"] = float(a_lens)
+    summary["a_lens_from"] = a_lens_from
     summary["noise"] = noise
     summary["noise_requested"] = requested
     if fallback:
@@ -201,7 +267,7 @@ def likelihood_cmd(
     sepdir: Annotated[Path, typer.Argument(help="separation output folder (cmb_mean.fits, cmb_cov.h5, mask.fits)")],
     out: Annotated[Path, typer.Option("--out", help="output folder (must not exist unless --overwrite)")],
     param: Annotated[str, typer.Option("--param", help="r, tau or r,tau")] = "r",
-    tau: Annotated[float, typer.Option("--tau", help="optical depth held fixed for the r likelihood (shipped grid 0.03..0.20)")] = 0.1,
+    tau: Annotated[float, typer.Option("--tau", help="optical depth held fixed for the r likelihood (0.03..0.20: the shipped spectra, interpolated between their values)")] = 0.1,
     r: Annotated[float, typer.Option("--r", help="tensor-to-scalar ratio held fixed for the tau likelihood")] = 0.0,
     r_max: Annotated[Optional[float], typer.Option("--r-max", help="explicit r grid 0..R_MAX (must contain the posterior); default 0..0.5, extended automatically")] = None,
     points: Annotated[int, typer.Option("--points", help="points of the r grid")] = 1001,
@@ -216,11 +282,15 @@ def likelihood_cmd(
                                                                  "the paper's recipe)",
                                                  show_default=False)] = None,
     exact_dense: Annotated[bool, typer.Option("--exact-dense", help="dense exact forms (the reference; slow) instead of the low-rank ones")] = False,
+    a_lens: Annotated[Optional[float], typer.Option("--a-lens", help="lensing amplitude of the signal covariance: the lensed scalar BB "
+                                                                     "times A_LENS (1 = no delensing); default: the one the "
+                                                                     "separation's simulation recorded, else 1",
+                                                    show_default=False)] = None,
 ) -> None:
     """Exact pixel likelihood of r and/or tau from a separation's CMB map and covariance."""
     s = run_likelihood(sepdir, param, out, tau=tau, r=r, r_max=r_max, points=points,
                        regularization=regularization, mask=mask, overwrite=overwrite, noise=noise,
-                       dense=exact_dense)
+                       dense=exact_dense, a_lens=a_lens)
     if s.get("noise_note"):
         typer.echo(f"note: {s['noise_note']}", err=True)
     typer.echo(f"wrote {out}: " + _one_line(s))

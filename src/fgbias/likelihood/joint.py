@@ -381,15 +381,15 @@ def _chain_diagnostics(cond_mean: np.ndarray) -> dict:
 
 # --------------------------------------------------------------------------- from the pipeline
 def build_problem(sm, data, post, geom, pixels: np.ndarray, tau: float = 0.1, lmax: int | None = None,
-                  regularization: float = 0.0) -> JointProblem:
+                  regularization: float = 0.0, a_lens: float = 1.0) -> JointProblem:
     """The :class:`JointProblem` of an exact separation (model, unit data, posterior, geometry).
 
     ``pixels``: the likelihood's unmasked RING pixels (increasing), as in
-    :class:`fgbias.likelihood.pixlike.PixelLikelihood`.
+    :class:`fgbias.likelihood.pixlike.PixelLikelihood`; ``a_lens``: the lensing amplitude of
+    ``S_scalar`` (its BB times ``a_lens``, as the simulator and the pixel likelihood use it).
     """
     from fgbias.likelihood.signal import signal_geometry
     from fgbias.separation import exact as E
-    from fgbias.separation import grid as G
     from fgbias.spectra import scalar_tensor
 
     if post is None:
@@ -410,22 +410,24 @@ def build_problem(sm, data, post, geom, pixels: np.ndarray, tau: float = 0.1, lm
         idx = g.index[sel]
         ev = E.evaluate_nodes(sm, data.take(idx), g.lo[sel], g.hi[sel], g.n)
         kk = g.n ** sm.n_dim
-        lw = G.log_trapezoid_weights(g.lo[sel], g.hi[sel], g.n)
+        lw = E.quadrature_log_weights(sm, ev["lnp"], g.lo[sel], g.hi[sel], g.n)
         shape = ev["lnp"].shape + (p_el,)
         groups.append(UnitGroup((ev["lnp"] + lw).reshape(idx.size, kk),
                                 np.broadcast_to(ev["cm"], shape).reshape(idx.size, kk, p_el).copy(),
                                 np.broadcast_to(ev["cv"], shape).reshape(idx.size, kk, p_el).copy(),
                                 pos_all[idx]))
     geo = signal_geometry(geom.nside, pixels, lmax)
-    scalar, tensor = scalar_tensor(tau)
+    scalar, tensor = scalar_tensor(tau, a_lens=a_lens)
     s_s, s_t = geo.covariances([(scalar.ee, scalar.bb), (tensor.ee, tensor.bb)], True)
     return JointProblem(tuple(groups), s_s, s_t, float(regularization), float(tau))
 
 
-def problem_from_separation(result, mask: np.ndarray | None = None, tau: float = 0.1) -> JointProblem:
+def problem_from_separation(result, mask: np.ndarray | None = None, tau: float = 0.1,
+                            a_lens: float = 1.0) -> JointProblem:
     """The :class:`JointProblem` of an exact :class:`~fgbias.separation.result.SeparationResult`.
 
-    ``mask``: the likelihood's (True = used), default the separation's CMB mask.
+    ``mask``: the likelihood's (True = used), default the separation's CMB mask; ``a_lens``:
+    lensing amplitude of ``S`` (:func:`build_problem`).
     """
     mk = result.cmb.mask if mask is None else mask
     if mk is None:
@@ -433,11 +435,13 @@ def problem_from_separation(result, mask: np.ndarray | None = None, tau: float =
     if result.posterior is None or result.unit_data is None:
         raise FgbiasError("the joint posterior needs the exact sampler's grids (at most 3 free parameters per unit)")
     pixels = np.flatnonzero(np.asarray(mk, dtype=float) > 0.5)
-    return build_problem(result.model, result.unit_data, result.posterior, result.geometry, pixels, tau)
+    return build_problem(result.model, result.unit_data, result.posterior, result.geometry, pixels, tau,
+                         a_lens=a_lens)
 
 
 def joint_r_posterior(result, mask: np.ndarray | None = None, tau: float = 0.1, n_iter: int = 200,
-                      burn_in: int = 40, chains: int = 2, seed: int = 0, realization: int = 0) -> JointResult:
+                      burn_in: int = 40, chains: int = 2, seed: int = 0, realization: int = 0,
+                      a_lens: float = 1.0) -> JointResult:
     """The joint posterior of r for an exact separation (see the module docstring).
 
     Parameters
@@ -452,5 +456,5 @@ def joint_r_posterior(result, mask: np.ndarray | None = None, tau: float = 0.1, 
     n_iter, burn_in, chains, seed, realization
         Chain settings (see :func:`run_joint`).
     """
-    prob = problem_from_separation(result, mask, tau)
+    prob = problem_from_separation(result, mask, tau, a_lens)
     return run_joint(prob, n_iter, burn_in, chains, seed, realization)

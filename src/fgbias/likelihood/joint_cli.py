@@ -4,7 +4,9 @@ A thin command over :mod:`fgbias.likelihood.joint`: it separates the data with t
 (the same call as ``fgbias separate``, no draws), then runs the Gibbs chain over indices, CMB
 map and r, and writes ``r_grid.csv`` (the Rao-Blackwellized posterior), ``r_summary.json``
 (summary, chain diagnostics, the resolved model, inputs and provenance) and ``r_likelihood.png``.
-Every argument is checked before any computation.
+Every argument is checked before any computation.  The signal covariance takes the lensing
+amplitude the CMB was simulated with (``simulation.cmb.a_lens`` of the folder's
+``config.resolved.toml``, 1 without one), recorded as ``a_lens`` in the summary.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ def run_joint_cli(source: Path, out: Path, case: str | None = None, tau: float =
 
     from fgbias.atomic import atomic_directory, check_output
     from fgbias.io import provenance, write_json
-    from fgbias.likelihood.cli import _write_csv
+    from fgbias.likelihood.cli import _write_csv, source_a_lens
     from fgbias.likelihood.joint import R_STEP, problem_from_separation, run_joint
     from fgbias.likelihood.plot import plot_curve
     from fgbias.observation import read_observation
@@ -49,12 +51,16 @@ def run_joint_cli(source: Path, out: Path, case: str | None = None, tau: float =
     if model.nside_beta is not None and model.nside_beta != obs.nside:
         raise ConfigError("fgbias joint is built for per-pixel indices (nside_beta = the map's Nside)")
 
+    # S with the lensing amplitude the CMB was simulated with (1 for data that are no simulation)
+    a_lens, a_lens_from = source_a_lens(Path(source))
+
     sep = separate(obs, model, sampler="exact", n_samples=0, seed=seed)
-    prob = problem_from_separation(sep, obs.mask, tau)
+    prob = problem_from_separation(sep, obs.mask, tau, a_lens)
     res = run_joint(prob, int(iterations), int(burn_in), int(chains), int(seed), int(realization), r_max=float(r_max))
     curve = res.curve(prob.n)
     summary = curve.summary()
-    summary.update(param="r", method="joint", tau=float(tau), diagnostics=res.diagnostics,
+    summary.update(param="r", method="joint", tau=float(tau), a_lens=float(a_lens), a_lens_from=a_lens_from,
+                   diagnostics=res.diagnostics,
                    inputs={"source": str(Path(source).resolve()), "model_from": origin,
                            "resolved_model": model.model_dump(mode="json"), "n": int(prob.n)},
                    units={"r": "dimensionless", "maps": "uK_CMB", "covariance": "uK_CMB^2"},

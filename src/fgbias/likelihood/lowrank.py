@@ -84,12 +84,21 @@ was dropped is a sum of many weak, nearly linear modes.  So:
    four maps; for tau, whose nodes snap to the 35-value grid and so do not fall where the error
    is largest, a move of 0.01 once left an error of 9e-3, so tau keeps the margin of 0.3.  If
    the nodes run out first, the dense forms are used instead (the caller's fallback), so the
-   result is either checked or exact.
+   result is either checked or exact.  (Since issue 21 the tau spectra are interpolated between
+   the shipped values and the tau nodes snap to the grid refined about the posterior, ``sigma /
+   33`` apart: they fall where they are wanted, as r's do; the margin is kept.)
 
 The curve is then exact (to round-off) at ``theta_0`` and the nodes, and within the check
 elsewhere in the range; the tests and ``fgbias bench`` compare it with the dense path over the
 3-sigma range (|Delta ln L| <= 0.01, sigma within 1%).  Outside the range the posterior weight
 is below e^-6 and the curve is the low-rank form plus the residual's linear continuation.
+
+Refined grids (issue 21, :mod:`fgbias.likelihood.pixlike`).  The fit range is measured on the
+curve's grid after it has been refined to tens of points per posterior sigma (on the coarse
+grids a LiteBIRD-class posterior spans two points and its trapezoid moments are off by tens of
+per cent), and the corrected curve is checked to keep its 3-sigma region inside the fitted
+range, else the fit is redone on the union.  A tau point of the refined grid costs one k x k
+Cholesky (:class:`LowRankTau`: the fixed part is factorized once per curve).
 
 Cost, and why the r curve does not reach 2 s at Nside 16 (issue 10).  Per r curve the method
 needs the fixed part's Cholesky, ``L^-1 Y``, ``G = U^T U`` and its k x k eigendecomposition,
@@ -129,6 +138,7 @@ __all__ = [
     "DLNL_TOLERANCE",
     "HarmonicBasis",
     "LowRankRFactor",
+    "LowRankTau",
     "PolynomialResidual",
     "ResidualFit",
     "default_l_cut",
@@ -371,6 +381,73 @@ def _logdet(chol: np.ndarray) -> float:
 
 
 # --- tau --------------------------------------------------------------------------------------
+class LowRankTau:
+    """``ln L`` and ``m^T (S + N)^-1 m`` for ``S + N = fixed + Y diag(d) Y^T``, any ``d >= 0``.
+
+    The fixed part is factorized once (in the constructor); each parameter value then costs one
+    k x k Cholesky of the capacitance ``M = I + D^{1/2} G D^{1/2}`` (module docstring), so a
+    fine grid of tau about a narrow posterior (issue 21) costs k^3 / 3 flops per point instead
+    of a dense value's n^3 / 3 (Nside 16: 18 ms against 0.4 s on one core).
+
+    Parameters
+    ----------
+    fixed : ndarray (n, n)
+        ``F`` (uK_CMB^2), overwritten by its Cholesky factor (not referenced afterwards).
+    basis : HarmonicBasis
+        ``Y`` (n, k).
+    data : ndarray (n, n_maps)
+        Maps (uK_CMB).
+    not_pd : callable
+        Builds the error raised if ``F`` is not positive definite.
+    """
+
+    def __init__(self, fixed: np.ndarray, basis: HarmonicBasis, data: np.ndarray,
+                 not_pd: Callable[[str, int], FgbiasError]) -> None:
+        self.n = fixed.shape[0]
+        self.not_pd = not_pd
+        chol = _cholesky(fixed, "fixed part of the low-rank tau likelihood", not_pd)
+        self.logdet_f = _logdet(chol)
+        w = sla.solve_triangular(chol, basis.y, lower=True, check_finite=False)
+        z = sla.solve_triangular(chol, data, lower=True, check_finite=False)
+        del chol
+        self.gram = w.T @ w
+        self.h = w.T @ z
+        self.zz = np.sum(z * z, axis=0)
+
+    @property
+    def k(self) -> int:
+        return self.gram.shape[0]
+
+    def lnl(self, low_variances: list[np.ndarray], progress: Callable[[int], None] | None = None
+            ) -> tuple[np.ndarray, np.ndarray]:
+        """``(lnl, quad)``, each (n_maps, len(low_variances)), for the variances ``d`` (k,) of
+        each parameter value (>= 0, uK_CMB^2)."""
+        lnl = np.empty((self.h.shape[1], len(low_variances)))
+        quad = np.empty_like(lnl)
+        k = self.k
+        m = np.empty_like(self.gram)  # refilled per value: (gram * s_i) * s_j in place, no temporaries
+        diag = np.diag_indices(k)
+        for i, d in enumerate(low_variances):
+            if np.any(d < 0):
+                raise FgbiasError("the low-multipole spectrum must be non-negative")
+            s = np.sqrt(d)
+            np.multiply(self.gram, s[:, None], out=m)
+            m *= s[None, :]
+            m[diag] += 1.0
+            try:
+                # m's lower triangle, factored in place through its transpose (Fortran order):
+                # no k x k copy per value (12% of a point at Nside 16)
+                r = sla.cholesky(m.T, lower=False, overwrite_a=True, check_finite=False).T
+            except np.linalg.LinAlgError:  # pragma: no cover - I + PSD is positive definite
+                raise self.not_pd("low-rank capacitance matrix", k) from None
+            v = sla.solve_triangular(r, s[:, None] * self.h, lower=True, check_finite=False)
+            quad[:, i] = self.zz - np.sum(v * v, axis=0)
+            lnl[:, i] = -0.5 * (quad[:, i] + self.logdet_f + _logdet(r) + self.n * _LN2PI)
+            if progress is not None:
+                progress(1)
+        return lnl, quad
+
+
 def low_rank_tau(
     fixed: np.ndarray,
     basis: HarmonicBasis,
@@ -379,7 +456,8 @@ def low_rank_tau(
     not_pd: Callable[[str, int], FgbiasError],
     progress: Callable[[int], None] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``ln L`` and ``m^T (S + N)^-1 m`` for ``S + N = fixed + Y diag(d_i) Y^T``, each ``d_i``.
+    """``ln L`` and ``m^T (S + N)^-1 m`` for ``S + N = fixed + Y diag(d_i) Y^T``, each ``d_i``
+    (a :class:`LowRankTau` used once).
 
     Parameters
     ----------
@@ -400,38 +478,7 @@ def low_rank_tau(
     -------
     lnl, quad : ndarray (n_maps, n_values)
     """
-    n = fixed.shape[0]
-    chol = _cholesky(fixed, "fixed part of the low-rank tau likelihood", not_pd)
-    logdet_f = _logdet(chol)
-    w = sla.solve_triangular(chol, basis.y, lower=True, check_finite=False)
-    z = sla.solve_triangular(chol, data, lower=True, check_finite=False)
-    del chol
-    gram = w.T @ w
-    h = w.T @ z
-    zz = np.sum(z * z, axis=0)
-    del w, z
-    lnl = np.empty((data.shape[1], len(low_variances)))
-    quad = np.empty_like(lnl)
-    k = gram.shape[0]
-    m = np.empty_like(gram)  # refilled per value: (gram * s_i) * s_j in place, no temporaries
-    diag = np.diag_indices(k)
-    for i, d in enumerate(low_variances):
-        if np.any(d < 0):
-            raise FgbiasError("the low-multipole spectrum must be non-negative")
-        s = np.sqrt(d)
-        np.multiply(gram, s[:, None], out=m)
-        m *= s[None, :]
-        m[diag] += 1.0
-        try:
-            r = sla.cholesky(m, lower=True, overwrite_a=True, check_finite=False)
-        except np.linalg.LinAlgError:  # pragma: no cover - I + PSD is positive definite
-            raise not_pd("low-rank capacitance matrix", k) from None
-        v = sla.solve_triangular(r, s[:, None] * h, lower=True, check_finite=False)
-        quad[:, i] = zz - np.sum(v * v, axis=0)
-        lnl[:, i] = -0.5 * (quad[:, i] + logdet_f + _logdet(r) + n * _LN2PI)
-        if progress is not None:
-            progress(1)
-    return lnl, quad
+    return LowRankTau(fixed, basis, data, not_pd).lnl(low_variances, progress)
 
 
 # --- r ----------------------------------------------------------------------------------------
@@ -559,17 +606,22 @@ RANGE_SIGMA = 3.5
 RANGE_DLNL = 6.0
 
 
-def fit_range(values: np.ndarray, lnl: np.ndarray) -> tuple[float, float]:
-    """The range on which a residual is fitted: posterior mean +- RANGE_SIGMA sigma, widened to
-    every ``values`` whose ``lnl`` is within RANGE_DLNL of the maximum.
+def fit_range(values: np.ndarray, lnl: np.ndarray, n_sigma: float = RANGE_SIGMA,
+              dlnl: float = RANGE_DLNL) -> tuple[float, float]:
+    """The range on which a residual is fitted: posterior mean +- ``n_sigma`` sigma (default
+    RANGE_SIGMA), widened to every ``values`` whose ``lnl`` is within ``dlnl`` (RANGE_DLNL) of
+    the maximum.  (With 3 and 4.5: the region where the acceptance bound is stated, which the
+    likelihood checks stays inside the fitted range after its grid is refined.)
 
     ``values`` are the points the posterior lives on (r >= 0 for r); returns ``(lo, hi)``.
+    The moments are trapezoid sums on ``values``: measured on a grid refined about the
+    posterior (issue 21), not on a coarse one where a narrow posterior spans two points.
     """
     v = np.asarray(values, dtype=float)
     f = np.where(np.isfinite(lnl), lnl, -np.inf)
     mean, sd = moments(v, f)
-    near = v[f >= np.max(f) - RANGE_DLNL]
-    return min(mean - RANGE_SIGMA * sd, float(near.min())), max(mean + RANGE_SIGMA * sd, float(near.max()))
+    near = v[f >= np.max(f) - dlnl]
+    return min(mean - n_sigma * sd, float(near.min())), max(mean + n_sigma * sd, float(near.max()))
 
 
 @dataclass(frozen=True)

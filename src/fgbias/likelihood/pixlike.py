@@ -14,8 +14,34 @@ eigendecomposition) and ``y = V^T L^-1 m``::
 which costs O(n) per r, for any r with ``1 + r lambda_max > 0`` (``S + N`` positive definite),
 slightly negative r included.
 
-tau (r fixed).  One Cholesky of ``S(tau) + N`` per tau of the shipped grid (35 values,
-0.03..0.20); ``ln det`` from the factor's diagonal, the quadratic form from one triangular solve.
+tau (r fixed).  One Cholesky of ``S(tau) + N`` per tau; ``ln det`` from the factor's diagonal,
+the quadratic form from one triangular solve.  The spectra at any tau of the shipped range
+0.03..0.20 are the shipped grid interpolated in tau (:func:`fgbias.spectra.scalar_tensor` with
+``interpolate=True``; nodes unchanged, accuracy in :mod:`fgbias.spectra`).
+
+Grids that resolve the posterior (issue 21).  At LiteBIRD-class noise ``sigma(r) ~ 4e-4`` and
+``sigma(tau) ~ 0.002-0.003``, below the step of the coarse grids (r: 1001 points on [0, 0.5],
+5e-4 apart; tau: the 35 shipped values, 0.005 apart).  So each curve is computed on the coarse
+grid first, which keeps the tails and the containment check, and then in union with a dense
+block about the posterior (:meth:`~fgbias.likelihood.summary.LikelihoodCurve.refinement`):
+spacing ``sigma / 40`` for r (O(n) or O(k) per point, to +-6 sigma) and ``sigma / 33`` for tau
+(one k x k Cholesky per point in the low-rank form, to +-5.25 sigma, about 350 points), across
+the peak, the maximum likelihood and the mean, sigma measured on the curve itself (for r near 0
+the width of the one-sided posterior); a block is added again until the curve has 30 points per
+sigma across the peak +- 5 sigma (36 for r, cheap), which its summary records and requires.
+Where the form is low-rank the residual polynomial is fitted on the refined grid (its range
+measured there), then the grid is refined on the corrected curve; if the corrected 3-sigma
+region has left the fitted range the fit is redone on the union of the ranges.  The tau nodes of
+the residual are grid points, and the tau grid is shared by the maps of one call (one block
+across their posteriors).  The low-rank tau form first scouts the uncorrected curve at 4 points
+per sigma (that curve can be far from the corrected one: Nside 8 at 0.01 uK, sigma 0.0038
+against 0.0027), enough for the residual's range, and places the fine block on the corrected
+curve.  Measured on the LiteBIRD-class test case (``tests/likelihood/test_resolution.py``,
+Nside 8, 0.01 uK): r 37 points per sigma, max |Delta ln L| against the dense form 7.5e-4 over
+the 3-sigma range; tau 36 points per sigma, 8.8e-5.
+
+Lensing amplitude.  ``a_lens`` scales the lensed scalar BB of ``S`` (``S_scalar`` above), as the
+simulator draws it (:mod:`fgbias.sky.cmb`); EE unchanged.
 
 Low-rank forms (default).  Unless ``dense=True`` (``--exact-dense``), both likelihoods use the
 Woodbury forms of :mod:`fgbias.likelihood.lowrank`: one Cholesky of a fixed part per map and
@@ -36,6 +62,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 import scipy.linalg as sla
@@ -45,10 +72,11 @@ from fgbias.errors import FgbiasError, MapError
 from fgbias.io import nside_of_length
 from fgbias.likelihood import lowrank
 from fgbias.likelihood.signal import SignalGeometry, signal_geometry
-from fgbias.likelihood.summary import CONTAINED_DLNL, LikelihoodCurve, LikelihoodSurface
+from fgbias.likelihood.summary import CONTAINED_DLNL, LikelihoodCurve, LikelihoodSurface, block_points
 from fgbias.products import CMBCovariance
 from fgbias.progress import progress_bar
-from fgbias.spectra import CMBSpectra, scalar_tensor, tau_grid
+from fgbias.spectra import (INTERPOLATION_RTOL, INTERPOLATION_RTOL_LOW, LOW_TAU, CMBSpectra, check_a_lens,
+                            scalar_tensor, tau_grid)
 
 __all__ = ["PixelLikelihood", "default_r_grid", "DEFAULT_R_MAX", "DEFAULT_R_POINTS"]
 
@@ -66,6 +94,28 @@ _SYMMETRY_RTOL = 1e-10
 _LN2PI = math.log(2.0 * math.pi)
 #: r values evaluated together by the O(n) formula (bounds the (chunk, n) temporaries).
 _R_CHUNK = 256
+#: Refinement of the grids about the posterior (issue 21, module docstring): spacing at most
+#: sigma / *_PER_SIGMA over the peak, ML and mean +- *_SIGMAS sigma.  r points cost O(n), so r
+#: takes a margin (40 for the 30 required, to 6 sigma, and a new block below 36); a tau point
+#: costs a k x k Cholesky (18 ms at Nside 16), so tau takes 33 per sigma to 5.25 sigma (about 350
+#: points), a margin of 10% for the change of sigma between the block's estimate and the end.
+R_REFINE_PER_SIGMA = 40.0
+R_REFINE_SIGMAS = 6.0
+R_REFINE_ACCEPT = 36.0
+TAU_REFINE_PER_SIGMA = 33.0
+TAU_REFINE_SIGMAS = 5.25
+#: Points per sigma of the low-rank tau form's first block, on the curve without its residual
+#: (enough for the trapezoid moments of the residual's fit range: exact to ~1e-8 for a Gaussian).
+TAU_SCOUT_PER_SIGMA = 4.0
+#: Most points one tau block may add (a coarser step beyond).
+TAU_REFINE_MAX = 2000
+#: Rounds of refinement (a block measured on a coarse grid can miss: the next round uses the
+#: width measured on the block) and of residual fits (when the corrected posterior leaves the
+#: fitted range).
+REFINE_ROUNDS = 4
+REFIT_ROUNDS = 3
+#: Spectra whose Wigner sums the dense tau form takes at once.
+_TAU_CHUNK = 32
 
 SpectraFn = Callable[[float], tuple[CMBSpectra, CMBSpectra]]
 
@@ -187,15 +237,22 @@ class PixelLikelihood:
     pixwin : bool
         Include the HEALPix polarization pixel window in ``S`` (the simulator applies it).
     spectra : callable, optional
-        ``tau -> (scalar, tensor at r = 1)``; default :func:`fgbias.spectra.scalar_tensor`.
+        ``tau -> (scalar, tensor at r = 1)``; default :func:`fgbias.spectra.scalar_tensor` with
+        ``interpolate=True`` (any tau of the shipped range 0.03..0.20) and ``a_lens``.
     taus : array_like, optional
-        Optical depths at which ``spectra`` can be evaluated; default the shipped grid.
+        Optical depths at which ``spectra`` can be evaluated (a custom ``spectra`` is used there
+        only: no refinement of the tau grid); default the shipped grid, the coarse pass of the
+        tau likelihood, which the default spectra refine anywhere in its range.
     dense : bool
         Use the dense exact forms for r and tau (the reference) instead of the low-rank ones
         of :mod:`fgbias.likelihood.lowrank` (default False).
     l_cut : int, optional
         Multipole split of the low-rank forms; default
         :func:`fgbias.likelihood.lowrank.default_l_cut` (by cost).
+    a_lens : float
+        Lensing amplitude of ``S``: the lensed scalar BB times ``a_lens`` (1, the default: no
+        delensing; finite, >= 0); it must be that of the map's CMB (the simulator's
+        ``simulation.cmb.a_lens``).  Only with the default spectra.
 
     Notes
     -----
@@ -216,6 +273,7 @@ class PixelLikelihood:
         taus=None,
         dense: bool = False,
         l_cut: int | None = None,
+        a_lens: float = 1.0,
     ) -> None:
         t0 = time.perf_counter()
         m = np.asarray(cmb_map, dtype=np.float64)
@@ -241,7 +299,14 @@ class PixelLikelihood:
         self.regularization = reg
         self.dense = bool(dense)
         self.l_cut = l_cut
-        self._spectra = spectra or (lambda tau: scalar_tensor(tau))
+        self.a_lens = check_a_lens(a_lens, "a_lens")
+        if spectra is not None and self.a_lens != 1.0:
+            raise FgbiasError("a_lens scales the shipped spectra; a spectra function must include the "
+                              "lensing amplitude itself (pass a_lens=1)")
+        # the default spectra interpolate the shipped grid in tau (fgbias.spectra): any tau of
+        # its range, so the tau grid can be refined about a narrow posterior
+        self._interpolable = spectra is None
+        self._spectra = spectra or partial(scalar_tensor, interpolate=True, a_lens=self.a_lens)
         self._taus = np.asarray(tau_grid() if taus is None else taus, dtype=float)
         self.data = np.concatenate([m[0, keep], m[1, keep]])
         # N of the unmasked pixels: its diagonal and its off-diagonal entries (the Q-U pairs of a
@@ -260,13 +325,21 @@ class PixelLikelihood:
 
     # --- helpers ---------------------------------------------------------------------------
     def _check_tau(self, tau: float) -> float:
+        """``tau`` (a grid value to 1e-9 becomes that value), or FgbiasError: off the range of
+        the spectra (default spectra: interpolated between their values, never extrapolated),
+        or off the grid of a custom ``spectra``."""
         tau = float(tau)
         i = int(np.argmin(np.abs(self._taus - tau)))
-        if not abs(self._taus[i] - tau) <= 1e-9:
-            raise FgbiasError(f"tau={tau:g} is not on the grid of shipped spectra "
-                              f"({self._taus[0]:g}..{self._taus[-1]:g} in steps of "
-                              f"{(self._taus[-1] - self._taus[0]) / max(1, self._taus.size - 1):g})")
-        return float(self._taus[i])
+        if abs(self._taus[i] - tau) <= 1e-9:
+            return float(self._taus[i])
+        lo, hi = float(self._taus[0]), float(self._taus[-1])
+        if self._interpolable:
+            if math.isfinite(tau) and lo <= tau <= hi:
+                return tau
+            raise FgbiasError(f"tau={tau:g} is outside the range of the shipped spectra ({lo:g}..{hi:g}; "
+                              f"interpolated between their values, not extrapolated)")
+        raise FgbiasError(f"tau={tau:g} is not on the grid of shipped spectra "
+                          f"({lo:g}..{hi:g} in steps of {(hi - lo) / max(1, self._taus.size - 1):g})")
 
     def _data_matrix(self, maps) -> np.ndarray:
         if maps is None:
@@ -373,7 +446,8 @@ class PixelLikelihood:
             ``[0, 0.5]``, doubled in range (same spacing) until the posterior is contained,
             plus points on ``(r_min, 0)`` where ``S + N`` stays positive definite (for an
             unbiased maximum-likelihood r at r = 0).  An explicit grid must contain the
-            posterior, else FgbiasError.
+            posterior, else FgbiasError.  Either is then refined about each map's posterior
+            to at least 30 points per sigma (module docstring); its own points are kept.
         tau : float
             Optical depth held fixed (on the shipped grid).
         points : int
@@ -403,14 +477,19 @@ class PixelLikelihood:
                 raise FgbiasError(f"the r grid must hold >= 3 finite increasing values, got {grid.size} values")
         t1 = time.perf_counter()
         y2, grids, lnls, quads = self._r_grids(fac, data, grid, int(points))
+        coarse = [g.size for g in grids]
+        # resolve each posterior (O(n) or O(k) per added point), before the residual's range is
+        # measured on the grid: on the coarse grid a posterior of sigma 4e-4 spans two points
+        grids, lnls, quads = self._refine_r(fac, y2, grids, lnls, quads, None)
         bar.update(1)
         residual = None
         if fac.method == "low-rank":
-            residual = self._r_residual(fac, data, y2, grids, lnls, bar.update)
-            if not residual.converged:  # the residual is not smooth enough: exact dense forms
+            residual, grids, lnls, quads = self._corrected_r(fac, data, y2, grids, lnls, quads, bar.update)
+            if residual is None:  # the residual is not smooth enough: exact dense forms
                 fac = self._cached_dense_rfactor(tau)
                 y2, grids, lnls, quads = self._r_grids(fac, data, grid, int(points))
-                residual = None
+                coarse = [g.size for g in grids]
+                grids, lnls, quads = self._refine_r(fac, y2, grids, lnls, quads, None)
         curves = []
         for col in range(y2.shape[1]):
             values, lnl, quad = grids[col], lnls[col], quads[col]
@@ -419,8 +498,11 @@ class PixelLikelihood:
                 exact = lowrank.CorrectedExact(exact, residual.lnl, col)
                 lnl = lnl + residual.lnl(values)[col]
                 quad = quad + residual.quad(values)[col]
-            curve = LikelihoodCurve("r", values, lnl, quad, self.n, {"tau": fac.tau}, prior_min=0.0,
-                                    timing={}, exact=exact)
+            curve = LikelihoodCurve("r", values, lnl, quad, self.n, {"tau": fac.tau, "a_lens": self.a_lens},
+                                    prior_min=0.0, timing={}, exact=exact,
+                                    grid_info={"coarse_points": int(coarse[col]),
+                                               "refined_points": int(values.size - coarse[col]),
+                                               **self._interpolation_info([fac.tau])})
             if explicit:
                 _require_contained(curve)
             curves.append(curve)
@@ -436,6 +518,69 @@ class PixelLikelihood:
         for c in curves:
             c.timing.update(timing)
         return curves
+
+    def _refine_r(self, fac, y2: np.ndarray, grids, lnls, quads, residual):
+        """Each map's grid with dense blocks about its posterior (:meth:`LikelihoodCurve.refinement`)
+        until it has :data:`~fgbias.likelihood.summary.MIN_POINTS_PER_SIGMA` points per sigma.
+
+        ``lnls``, ``quads`` are and stay those of ``fac`` (the low-rank form without its residual);
+        the blocks are placed on the curve ``residual`` corrects, when given.  A block costs
+        O(n) (dense) or O(k) (low-rank) per point, and stays within the grid's range.
+        """
+        out_g, out_l, out_q = [], [], []
+        for col in range(y2.shape[1]):
+            yc = y2[:, col:col + 1]
+            values, lnl, quad = grids[col], lnls[col], quads[col]
+            base = fac.exact_fn(yc)
+            fn = base if residual is None else lowrank.CorrectedExact(base, residual.lnl, col)
+            for _ in range(REFINE_ROUNDS):
+                shown = lnl if residual is None else lnl + residual.lnl(values)[col]
+                curve = LikelihoodCurve("r", values, shown, quad, self.n, {}, prior_min=0.0, exact=fn,
+                                        min_points_per_sigma=None)
+                new = curve.refinement(R_REFINE_PER_SIGMA, R_REFINE_SIGMAS, accept=R_REFINE_ACCEPT)
+                if new.size == 0:
+                    break
+                l_new, q_new = fac.lnl(new, yc)
+                values, (lnl, quad) = _merge(values, (lnl, quad), new, (l_new[0], q_new[0]))
+            out_g.append(values)
+            out_l.append(lnl)
+            out_q.append(quad)
+        return out_g, out_l, out_q
+
+    def _r_fit_range(self, grids, lnls, residual, n_sigma: float = lowrank.RANGE_SIGMA,
+                     dlnl: float = lowrank.RANGE_DLNL) -> tuple[float, float]:
+        """Union over maps of :func:`lowrank.fit_range` on ``r >= 0`` (of the corrected curves
+        when ``residual`` is given)."""
+        lo, hi = math.inf, -math.inf
+        for col, (values, lnl) in enumerate(zip(grids, lnls)):
+            pos = values >= 0
+            shown = lnl if residual is None else lnl + residual.lnl(values)[col]
+            a, b = lowrank.fit_range(values[pos], shown[pos], n_sigma, dlnl)
+            lo, hi = min(lo, a), max(hi, b)
+        return max(lo, 0.0), hi
+
+    def _corrected_r(self, fac, data, y2, grids, lnls, quads, progress):
+        """The residual of the low-rank r form, fitted on the refined grids, and the grids
+        refined again on the corrected curves.
+
+        The residual is fitted on the union over maps of :func:`lowrank.fit_range` of the
+        uncorrected curves.  If the corrected curves' 3-sigma region (``ln L >= max - 4.5`` and
+        mean +- 3 sigma, where the acceptance bound is stated) leaves that range, the fit is redone
+        on the union of both ranges (at most :data:`REFIT_ROUNDS` fits).  Returns ``(None, ...)``
+        when a fit does not converge or the range does not settle (the caller uses the dense form).
+        """
+        lo, hi = self._r_fit_range(grids, lnls, None)
+        for _ in range(REFIT_ROUNDS):
+            fit = self._r_residual(fac, data, y2, lo, hi, progress)
+            if not fit.converged:
+                return None, grids, lnls, quads
+            grids, lnls, quads = self._refine_r(fac, y2, grids, lnls, quads, fit)
+            a, b = self._r_fit_range(grids, lnls, fit, 3.0, 4.5)
+            if a >= lo and b <= hi:
+                return fit, grids, lnls, quads
+            a, b = self._r_fit_range(grids, lnls, fit)
+            lo, hi = min(lo, a), max(hi, b)
+        return None, grids, lnls, quads
 
     def _cached_dense_rfactor(self, tau: float) -> _RFactor:
         tau = self._check_tau(tau)
@@ -460,13 +605,9 @@ class PixelLikelihood:
             quads.append(quad[0])
         return y2, grids, lnls, quads
 
-    def _r_residual(self, fac, data: np.ndarray, y2: np.ndarray, grids, lnls, progress) -> lowrank.ResidualFit:
-        """The truncation residual of the low-rank r form, fitted and checked on dense values."""
-        lo, hi = math.inf, -math.inf
-        for values, lnl in zip(grids, lnls):
-            pos = values >= 0
-            a, b = lowrank.fit_range(values[pos], lnl[pos])
-            lo, hi = min(lo, a), max(hi, b)
+    def _r_residual(self, fac, data: np.ndarray, y2: np.ndarray, lo: float, hi: float, progress) -> lowrank.ResidualFit:
+        """The truncation residual of the low-rank r form, fitted and checked on dense values on
+        ``[lo, hi]`` (:meth:`_r_fit_range`, r >= 0)."""
         # the fit range is where the posterior lives, r >= 0 (the prior): S + N stays positive
         # definite down to r_min < 0, but near it the dense and low-rank ln det both have a log
         # singularity, at slightly different r, so the residual is far from polynomial on the
@@ -515,15 +656,22 @@ class PixelLikelihood:
         return self.tau_curves(None, tau_grid, r)[0]
 
     def tau_curves(self, maps=None, tau_grid=None, r: float = 0.0) -> list[LikelihoodCurve]:
-        """Exact ln L(tau) at fixed r: one Cholesky per tau, shared by all maps.
+        """Exact ln L(tau) at fixed r, one curve per map, on one grid shared by all maps.
+
+        The coarse pass runs on ``tau_grid`` (default the 35 shipped values, 0.03..0.20); then,
+        with the default (interpolated) spectra, dense blocks are added about each map's
+        posterior until the grid has :data:`~fgbias.likelihood.summary.MIN_POINTS_PER_SIGMA`
+        points per sigma across the peak +- 5 sigma (one k x k Cholesky per added point in the
+        low-rank form, one n x n in the dense one; module docstring).
 
         Parameters
         ----------
         maps : ndarray (n_maps, 2, npix), optional
             Other Q/U maps (uK_CMB); default the instance's map.
         tau_grid : array_like, optional
-            Values of the shipped grid (default: all 35, 0.03..0.20).  An explicit grid must
-            contain the posterior, else FgbiasError.
+            Coarse grid: increasing values in the range of the spectra (any value of 0.03..0.20
+            with the default spectra; a custom ``spectra``: its ``taus``).  An explicit grid
+            must contain the posterior, else FgbiasError.
         r : float
             Tensor-to-scalar ratio held fixed (>= 0).
         """
@@ -536,37 +684,190 @@ class PixelLikelihood:
         if taus.size < 3 or np.any(np.diff(taus) <= 0):
             raise FgbiasError(f"the tau grid must hold >= 3 increasing values, got {taus.size}")
         data = self._data_matrix(maps)
-        spectra = []
-        for tau in taus:
-            s, t = self._spectra(float(tau))
-            spectra.append((s.ee + r * t.ee, s.bb + r * t.bb))
-        info: dict = {"method": "dense"}
+        spectra = self._tau_spectra(taus, r)
+        coarse = taus.size
         with progress_bar(taus.size, "tau likelihood", unit="tau") as bar:
             if self.dense:
                 lnl, quad = self._dense_tau(data, taus, spectra, r, bar.update)
+                taus, lnl, quad = self._refine_tau(taus, lnl, quad, self._dense_tau_fn(data, r), None)
+                info: dict = {"method": "dense"}
             else:
-                lnl, quad, info = self._low_rank_tau(data, taus, spectra, r, bar.update)
+                taus, lnl, quad, info = self._low_rank_tau(data, taus, spectra, r, bar.update)
         total = time.perf_counter() - t0
         timing = {**info, "setup_s": 0.0, "eval_s": float(total), "per_point_s": float(total / taus.size),
                   "total_s": float(total)}
-        curves = [LikelihoodCurve("tau", taus, lnl[k], quad[k], self.n, {"r": r}, timing=dict(timing))
+        grid_info = {"coarse_points": int(coarse), "refined_points": int(taus.size - coarse),
+                     **self._interpolation_info(taus)}
+        curves = [LikelihoodCurve("tau", taus, lnl[k], quad[k], self.n, {"r": r, "a_lens": self.a_lens},
+                                  timing=dict(timing), grid_info=dict(grid_info))
                   for k in range(data.shape[1])]
         if explicit:
             for c in curves:
                 _require_contained(c)
         return curves
 
+    def _interpolation_info(self, taus) -> dict:
+        """For a summary's grid record: whether spectra between the shipped values were used,
+        and their stated relative accuracy (:mod:`fgbias.spectra`: coarser below ``LOW_TAU``)."""
+        taus = np.asarray(taus, dtype=float)
+        off = taus[np.min(np.abs(taus[:, None] - self._taus[None, :]), axis=1) > 1e-9]
+        if not self._interpolable or off.size == 0:
+            return {"spectra_interpolated": False}
+        rtol = INTERPOLATION_RTOL_LOW if float(off.min()) < LOW_TAU else INTERPOLATION_RTOL
+        return {"spectra_interpolated": True, "spectra_rtol": float(rtol)}
+
+    def _tau_spectrum(self, tau: float, r: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(C_l^EE, C_l^BB)`` of ``scalar(tau) + r tensor(tau)`` (uK_CMB^2)."""
+        s, t = self._spectra(float(tau))
+        return s.ee + r * t.ee, s.bb + r * t.bb
+
+    def _tau_spectra(self, taus, r: float) -> list[tuple[np.ndarray, np.ndarray]]:
+        return [self._tau_spectrum(t, r) for t in taus]
+
     def _dense_tau(self, data, taus, spectra, r, progress) -> tuple[np.ndarray, np.ndarray]:
         """One Cholesky of ``S(tau) + N`` per tau (the exact reference)."""
-        lnl = np.empty((data.shape[1], taus.size))
+        lnl = np.empty((data.shape[1], len(taus)))
         quad = np.empty_like(lnl)
-        for i, s in enumerate(self.geometry.covariances(spectra, self.pixwin, reuse=True)):
-            chol = _cholesky(self._add_noise(s), f"r={r:g}, tau={taus[i]:g}")
-            z = sla.solve_triangular(chol, data, lower=True, check_finite=False)
-            quad[:, i] = np.sum(z * z, axis=0)
-            lnl[:, i] = -0.5 * (quad[:, i] + _logdet(chol) + self.n * _LN2PI)
-            progress(1)
+        # the Wigner sums of a chunk of spectra at once (a fine grid's 350 at once would hold
+        # two (distinct separations x 350) arrays, 0.7 GB at Nside 16)
+        for a in range(0, len(taus), _TAU_CHUNK):
+            chunk = spectra[a:a + _TAU_CHUNK]
+            for j, s in enumerate(self.geometry.covariances(chunk, self.pixwin, reuse=True)):
+                i = a + j
+                chol = _cholesky(self._add_noise(s), f"r={r:g}, tau={taus[i]:g}")
+                z = sla.solve_triangular(chol, data, lower=True, check_finite=False)
+                quad[:, i] = np.sum(z * z, axis=0)
+                lnl[:, i] = -0.5 * (quad[:, i] + _logdet(chol) + self.n * _LN2PI)
+                if progress is not None:
+                    progress(1)
         return lnl, quad
+
+    def _dense_tau_fn(self, data, r: float):
+        """``taus -> (lnl, quad)`` by the dense form (for :meth:`_refine_tau`)."""
+        return lambda taus: self._dense_tau(data, taus, self._tau_spectra(taus, r), r, None)
+
+    def _refine_tau(self, taus, lnl, quad, evaluate, residual, per_sigma: float = TAU_REFINE_PER_SIGMA,
+                    accept: float | None = None):
+        """The grid shared by all maps, with dense blocks about each map's posterior
+        (:meth:`LikelihoodCurve.refinement`, the spline of ln L) until every curve has
+        :data:`~fgbias.likelihood.summary.MIN_POINTS_PER_SIGMA` points per sigma.
+
+        ``evaluate(taus) -> (lnl, quad)`` (n_maps, taus.size) gives the values of the new points
+        (the low-rank form without its residual, or the dense form); ``lnl``, ``quad`` stay of
+        that form, the blocks are placed on the curves ``residual`` corrects, when given.  The
+        blocks stay in the grid's range.  ``per_sigma`` and ``accept`` as in
+        :meth:`LikelihoodCurve.refinement_block` (a scout: a few points per sigma, enough to
+        measure the fit range of the residual).  A custom ``spectra`` (no interpolation) is not
+        refined.
+        """
+        if not self._interpolable:
+            return taus, lnl, quad
+        for _ in range(REFINE_ROUNDS):
+            shown = lnl if residual is None else lnl + residual.lnl(taus)
+            blocks = []
+            for k in range(lnl.shape[0]):
+                curve = LikelihoodCurve("tau", taus, shown[k], quad[k], self.n, {}, min_points_per_sigma=None)
+                blk = curve.refinement_block(per_sigma, TAU_REFINE_SIGMAS, max_points=TAU_REFINE_MAX, accept=accept)
+                if blk is not None:
+                    blocks.append(blk)
+            if not blocks:
+                break
+            # one block for all maps (their union at the finest step), not one per map: the maps
+            # of an ensemble would interleave their blocks into one far denser than any needs
+            start, stop = min(b[0] for b in blocks), max(b[1] for b in blocks)
+            new = block_points(taus, start, stop, max(min(b[2] for b in blocks), (stop - start) / TAU_REFINE_MAX))
+            if new.size == 0:
+                break
+            l_new, q_new = evaluate(new)
+            taus, (lnl, quad) = _merge(taus, (lnl, quad), new, (l_new, q_new))
+        return taus, lnl, quad
+
+    def _tau_fit_range(self, taus, lnl, residual, n_sigma: float = lowrank.RANGE_SIGMA,
+                       dlnl: float = lowrank.RANGE_DLNL) -> tuple[float, float]:
+        shown = lnl if residual is None else lnl + residual.lnl(taus)
+        lo, hi = math.inf, -math.inf
+        for row in shown:
+            a, b = lowrank.fit_range(taus, row, n_sigma, dlnl)
+            lo, hi = min(lo, a), max(hi, b)
+        return lo, hi
+
+    def _low_rank_tau(self, data, taus, spectra, r, progress):
+        """The tau likelihood by Woodbury about ``tau_0`` plus the checked residual polynomial
+        (:mod:`~fgbias.likelihood.lowrank`), on the grid refined about the posterior; dense for a
+        short grid or when a check fails.  Returns ``(taus, lnl, quad, info)``.
+
+        Order: the coarse pass and the refinement on the low-rank form (k x k per point), then
+        the residual fitted on the refined grid (its range measured there, its nodes snapped to
+        grid points, so the curve is exact at grid points), then the grid refined again on the
+        corrected curves; if their 3-sigma region left the fitted range the fit is redone on the
+        union of both ranges (dense values are cached by tau, so a refit pays only new nodes).
+        """
+        i0 = int(np.argmin(np.abs(taus - lowrank.TAU_FIDUCIAL)))
+        tau0 = float(taus[i0])
+        l_cut, l_cut_b = self._tau_l_cuts(taus, spectra, i0)
+        if taus.size <= 8 or max(l_cut, l_cut_b) >= self.geometry.lmax:
+            return (*self._dense_refined_tau(data, taus, spectra, r, progress), {"method": "dense"})
+        coarse, coarse_spectra = taus, spectra
+        ref = spectra[i0]
+        basis = lowrank.harmonic_basis(self.nside, self.pixels, l_cut, l_cut_b)
+        high = (lowrank._truncate(ref[0], l_cut, True), lowrank._truncate(ref[1], l_cut_b, True))
+        fixed = self._add_noise(self.geometry.covariance(*high, self.pixwin, out=self._workspace()))
+        w2 = self._window2()
+        form = lowrank.LowRankTau(fixed, basis, data, _not_pd)
+        # fixed (the workspace) now holds its Cholesky factor, which nothing references any more:
+        # every dense node refills it (a fresh n x n array costs more than its assembly where the
+        # machine backs new pages lazily: 0.4 s against 0.16 s at Nside 16 on the reference VM)
+        buf = fixed
+
+        def low(x):
+            return form.lnl([basis.variances(*self._tau_spectrum(t, r), w2) for t in x])
+
+        lnl, quad = form.lnl([basis.variances(ee, bb, w2) for ee, bb in spectra], progress)
+        # a scout of the uncorrected curve, enough to measure the residual's range: that curve
+        # can be far from the corrected one (Nside 8 at 0.01 uK: sigma 0.0038 against 0.0027),
+        # so resolving it at 30 points per sigma would mostly be spent where the final block is not
+        # (there: 454 points in all with a scout at 8 per sigma, 666 without one)
+        taus, lnl, quad = self._refine_tau(taus, lnl, quad, low, None, TAU_SCOUT_PER_SIGMA, 0.75 * TAU_SCOUT_PER_SIGMA)
+        dense_values: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        lo, hi = self._tau_fit_range(taus, lnl, None)
+        for _ in range(REFIT_ROUNDS):
+            fit = self._tau_residual(data, taus, lnl, quad, r, tau0, lo, hi, buf, dense_values, progress)
+            if not fit.converged:
+                break
+            taus, lnl, quad = self._refine_tau(taus, lnl, quad, low, fit)
+            a, b = self._tau_fit_range(taus, lnl, fit, 3.0, 4.5)
+            if a >= lo and b <= hi:
+                info = {"method": "low-rank", "l_cut": int(l_cut), "l_cut_b": int(l_cut_b), "modes": int(basis.k),
+                        "fiducial": tau0, "exact_at": [*fit.exact_points(tau0)],
+                        "check_dlnl": float(fit.check_error), "dense_values": len(dense_values)}
+                return taus, lnl + fit.lnl(taus), quad + fit.quad(taus), info
+            a, b = self._tau_fit_range(taus, lnl, fit)
+            lo, hi = min(lo, a), max(hi, b)
+        # the residual is not smooth enough (or its range did not settle): exact dense forms
+        return (*self._dense_refined_tau(data, coarse, coarse_spectra, r, progress), {"method": "dense"})
+
+    def _dense_refined_tau(self, data, taus, spectra, r, progress):
+        lnl, quad = self._dense_tau(data, taus, spectra, r, progress)
+        return self._refine_tau(taus, lnl, quad, self._dense_tau_fn(data, r), None)
+
+    def _tau_residual(self, data, taus, lnl, quad, r, tau0, lo, hi, buf, cache, progress) -> lowrank.ResidualFit:
+        """The truncation residual of the low-rank tau form on ``[lo, hi]``, from dense values at
+        grid points (``cache``: tau -> dense (lnl, quad), filled and reused)."""
+        index = {float(t): j for j, t in enumerate(taus)}
+
+        def snap(x: float) -> float:
+            return float(taus[int(np.argmin(np.abs(taus - x)))])
+
+        def diff(x: float) -> np.ndarray:
+            j = index[x]
+            if x not in cache:
+                cache[x] = self._dense_at(r, x, data, self.total_covariance(r, x, out=buf))
+                progress(0)
+            e_lnl, e_quad = cache[x]
+            return np.stack([e_lnl - lnl[:, j], e_quad - quad[:, j]], axis=1)
+
+        return lowrank.fit_residual(tau0, lo, hi, diff, snap=snap)
+
 
     # --- low-rank forms (fgbias.likelihood.lowrank) --------------------------------------------
     def _window2(self) -> np.ndarray:
@@ -598,48 +899,6 @@ class PixelLikelihood:
         dropped = lowrank.dropped_information(dcl, spectra[i0], self._window2(), noise_l, lmax)
         return lowrank.information_l_cuts(dropped, lmax, lowrank.RANK_BUDGET * self.n)
 
-    def _low_rank_tau(self, data, taus, spectra, r, progress):
-        """The tau likelihood by Woodbury about ``tau_0`` plus the checked residual polynomial
-        (:mod:`~fgbias.likelihood.lowrank`); dense for a short grid or when a check fails."""
-        i0 = int(np.argmin(np.abs(taus - lowrank.TAU_FIDUCIAL)))
-        l_cut, l_cut_b = self._tau_l_cuts(taus, spectra, i0)
-        if taus.size <= 8 or max(l_cut, l_cut_b) >= self.geometry.lmax:
-            return (*self._dense_tau(data, taus, spectra, r, progress), {"method": "dense"})
-        ref = spectra[i0]
-        basis = lowrank.harmonic_basis(self.nside, self.pixels, l_cut, l_cut_b)
-        high = (lowrank._truncate(ref[0], l_cut, True), lowrank._truncate(ref[1], l_cut_b, True))
-        fixed = self._add_noise(self.geometry.covariance(*high, self.pixwin, out=self._workspace()))
-        w2 = self._window2()
-        d = [basis.variances(ee, bb, w2) for ee, bb in spectra]
-        lnl, quad = lowrank.low_rank_tau(fixed, basis, d, data, _not_pd, progress)
-        # fixed (the workspace) now holds its Cholesky factor, which nothing references any more:
-        # every dense node refills it (a fresh n x n array costs more than its assembly where the
-        # machine backs new pages lazily: 0.4 s against 0.16 s at Nside 16 on the reference VM)
-        buf = fixed
-        # the truncation residual, fitted and checked on dense values about the posterior
-        lo, hi = math.inf, -math.inf
-        for row in lnl:
-            a, b = lowrank.fit_range(taus, row)
-            lo, hi = min(lo, a), max(hi, b)
-        index = {float(t): j for j, t in enumerate(taus)}
-
-        def snap(x: float) -> float:
-            return float(taus[int(np.argmin(np.abs(taus - x)))])
-
-        def diff(x: float) -> np.ndarray:
-            j = index[x]
-            e_lnl, e_quad = self._dense_at(r, x, data, self.total_covariance(r, x, out=buf))
-            progress(0)
-            return np.stack([e_lnl - lnl[:, j], e_quad - quad[:, j]], axis=1)
-
-        fit = lowrank.fit_residual(float(taus[i0]), lo, hi, diff, snap=snap)
-        if not fit.converged:  # the residual is not smooth enough: exact dense forms
-            return (*self._dense_tau(data, taus, spectra, r, progress), {"method": "dense"})
-        info = {"method": "low-rank", "l_cut": int(l_cut), "l_cut_b": int(l_cut_b), "modes": int(basis.k),
-                "fiducial": float(taus[i0]),
-                "exact_at": [*fit.exact_points(float(taus[i0]))], "check_dlnl": float(fit.check_error)}
-        return lnl + fit.lnl(taus), quad + fit.quad(taus), info
-
     def _low_rank_rfactor(self, tau: float):
         """The low-rank r factor at ``tau`` about ``r_0`` (no residual yet), or None."""
         t0 = time.perf_counter()
@@ -668,8 +927,11 @@ class PixelLikelihood:
             r >= 0; default as many points as the r curve at tau = 0.1 on [0, 1.5 r_5sigma],
             r_5sigma being where that curve is 12.5 below its maximum.
         tau_grid : array_like, optional
-            Values of the shipped grid; default the shipped values where the tau likelihood at
-            the r curve's best r is within 12.5 of its maximum (5 sigma), plus one each side.
+            Values in the range of the spectra; default the shipped values where the tau
+            likelihood at the r curve's best r is within 12.5 of its maximum (5 sigma), plus one
+            each side.  (The surface's tau axis stays this coarse, one r factorization per tau;
+            its marginals report their resolution without refusing it: module
+            :mod:`fgbias.likelihood.summary`.)
         """
         t0 = time.perf_counter()
         if r_grid is None or tau_grid is None:
@@ -684,7 +946,11 @@ class PixelLikelihood:
             if tau_grid is None:
                 r_best = max(0.0, rc.summary()["ml"])
                 tc = self.tau_curve(r=r_best)
-                near = np.flatnonzero(tc.lnl >= np.max(tc.lnl) - 12.5)
+                # the refined tau curve's 5-sigma region, in indices of the shipped grid
+                near_tau = tc.values[tc.lnl >= np.max(tc.lnl) - 12.5]
+                near = np.flatnonzero((self._taus >= near_tau[0] - 1e-12) & (self._taus <= near_tau[-1] + 1e-12))
+                if near.size == 0:  # the region lies between two shipped values
+                    near = np.array([int(np.searchsorted(self._taus, near_tau[0])) - 1])
                 lo, hi = max(0, near[0] - 1), min(self._taus.size - 1, near[-1] + 1)
                 tau_grid = self._taus[lo:hi + 1]
                 if tau_grid.size < 3:
@@ -701,7 +967,8 @@ class PixelLikelihood:
             fac = self._make_rfactor(float(tau))
             lnl[i] = fac.lnl(r_grid, fac.squared_projections(y))[0][0]
             if fac.method == "low-rank":
-                fit = self._r_residual(fac, y, fac.squared_projections(y), [r_grid], [lnl[i]], lambda k: None)
+                lo, hi = self._r_fit_range([r_grid], [lnl[i]], None)
+                fit = self._r_residual(fac, y, fac.squared_projections(y), lo, hi, lambda k: None)
                 if fit.converged:
                     lnl[i] += fit.lnl(r_grid)[0]
                 else:
@@ -727,6 +994,13 @@ class _RExact:
 
     def __call__(self, r: np.ndarray) -> np.ndarray:
         return self.fac.lnl(r, self.y2)[0][0]
+
+
+def _merge(values: np.ndarray, arrays: tuple, new: np.ndarray, new_arrays: tuple):
+    """``values`` and ``new`` (distinct) in increasing order, with the arrays along their last axis."""
+    v = np.concatenate([values, new])
+    order = np.argsort(v, kind="stable")
+    return v[order], tuple(np.concatenate([a, b], axis=-1)[..., order] for a, b in zip(arrays, new_arrays))
 
 
 def _require_contained(curve: LikelihoodCurve) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -41,12 +42,23 @@ def plot_curves(curves: Sequence[LikelihoodCurve], path: str | Path, labels: Seq
         raise ValueError("no curve to plot")
     param = curves[0].param
     plt, (fig, ax) = _figure(figsize=(5.5, 3.8))
+    lo, hi = math.inf, -math.inf
     for k, c in enumerate(curves):
         x, post = c.fine_posterior()
         lab = None if labels is None else labels[k]
-        ax.plot(x, post / max(post.max(), 1e-300), label=lab)
+        rel = post / max(post.max(), 1e-300)
+        ax.plot(x, rel, label=lab)
+        seen = x[rel > 1e-4]
+        if seen.size:
+            lo, hi = min(lo, float(seen[0])), max(hi, float(seen[-1]))
     if truth is not None:
         ax.axvline(truth, color="k", ls=":", lw=1, label="input")
+        lo, hi = min(lo, truth), max(hi, truth)
+    if hi > lo:
+        # the posteriors, not the whole grid: at LiteBIRD-class noise a posterior of r is 4e-4
+        # wide on a grid reaching 0.5 (issue 21)
+        pad = 0.05 * (hi - lo)
+        ax.set_xlim(lo - pad, hi + pad)
     ax.set_xlabel(_LABEL.get(param, param))
     ax.set_ylabel("posterior / peak")
     ax.set_ylim(0, 1.05)

@@ -16,8 +16,12 @@ Reported (seconds, per second, MB):
 * ``peak_traced_mb``: peak memory allocated during each stage (tracemalloc, which sees numpy
   arrays), and ``max_rss_mb`` of the process.
 
+* ``litebird``: the exact mean + covariance of the same sky in the 15 LiteBIRD bands (and with
+  test H's off-centre dust prior), timed in the same loop as the Planck one, and their ratio.
+
 Targets (issue 3, this 2-core machine): exact mean + covariance <= 2 s; exact at least 100x
-more effective samples per second than gibbs.
+more effective samples per second than gibbs.  Issue 21: the 15-band separation at most 3x the
+7-channel one.
 """
 
 from __future__ import annotations
@@ -44,6 +48,16 @@ def _problem(quick: bool):
     return simulate(case, r=0.0, seed=1, nside=nside).observation, case.model, f"test 1, r = 0, seed 1, Nside {nside}"
 
 
+def _litebird_problem(quick: bool):
+    from fgbias.config import get_case, with_overrides
+    from fgbias.sky.simulate import simulate
+
+    case = with_overrides(get_case("1"), instrument=["litebird"])
+    nside = 8 if quick else 16
+    return (simulate(case, r=0.001, seed=7, nside=nside).observation, case.model,
+            f"test 1 with the litebird preset (15 bands), r = 0.001, seed 7, Nside {nside}")
+
+
 def _traced(fn):
     tracemalloc.start()
     try:
@@ -63,11 +77,35 @@ def run(quick: bool = False) -> dict:
     out: dict = {"problem": what, "channels": len(obs.channels), "nside": obs.nside,
                  "units": None, "free_parameters_per_unit": None}
 
-    times = []
+    # the same sky seen by the 15 LiteBIRD bands (issue 21), timed in the same loop as the
+    # 7 Planck channels so that the two share the machine's state; and test H's off-centre
+    # dust prior on it (narrow posteriors 1 prior sigma from the prior mean)
+    lb_obs, lb_model, lb_what = _litebird_problem(quick)
+    from fgbias.config import get_case
+
+    times, lb_times, lbh_times = [], [], []
     for _ in range(3):
         t0 = time.perf_counter()
         res = separate(obs, model, n_samples=0)
         times.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        lb = separate(lb_obs, lb_model, n_samples=0)
+        lb_times.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        lbh = separate(lb_obs, get_case("H").model, n_samples=0)
+        lbh_times.append(time.perf_counter() - t0)
+    out["litebird"] = {
+        "problem": lb_what, "channels": len(lb_obs.channels),
+        "exact_mean_cov_s": min(lb_times), "exact_mean_cov_median_s": statistics.median(lb_times),
+        "over_planck": min(lb_times) / min(times), "target_over_planck": 3.0,
+        "grid_check_max": lb.diagnostics["grid_check_max"], "mode_gap_max": lb.diagnostics["mode_gap_max"],
+        "units_retried": lb.diagnostics["units_retried"], "refinement_levels": lb.grid["refinement_levels"],
+        "test_H_prior_exact_mean_cov_s": min(lbh_times),
+        "test_H_prior_over_planck": min(lbh_times) / min(times),
+        "test_H_prior_grid_check_max": lbh.diagnostics["grid_check_max"],
+        "test_H_prior_units_retried": lbh.diagnostics["units_retried"],
+        "test_H_prior_chi2_max": float(np.max(lbh.chi2)),
+    }
     out.update(units=res.geometry.n_units, free_parameters_per_unit=res.model.n_dim,
                exact_mean_cov_s=min(times), exact_mean_cov_median_s=statistics.median(times),
                exact_grid=res.grid, exact_grid_check_max=res.diagnostics["grid_check_max"],

@@ -162,4 +162,9 @@ def summary_line(result, out: Path) -> str:
     if "grid_check_max" in dg:
         line += (f", grid check max {dg['grid_check_max']:.1e} ({dg['grid_check_units_above_tol']} units above "
                  f"{result.grid.get('check_tol', 0):g})")
+    if dg.get("units_misfit"):
+        w = dg["worst_unit"]
+        line += (f", {dg['units_misfit']} units misfit at p < {dg['misfit_p_threshold']:g} (worst {w['where']}: "
+                 f"chi2 {w['chi2']:.4g} for {w['n_data']} data; total chi2 {dg['chi2_total_excess_sigma']:+.1f} sigma "
+                 f"from its expectation)")
     return line + f", {t['total_s']:.1f} s"

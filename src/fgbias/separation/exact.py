@@ -48,6 +48,25 @@ the CMB in antenna temperature and the CMB's conditional variance rises steeply 
 about 90% of test F's units double at least once).  The largest change left is reported per unit
 (``UnitPosterior.check``) and summarized in ``separation.json``.
 
+Locating the mode (issue 21).  At LiteBIRD-class noise a bright pixel's posterior is ~1000
+times narrower than its prior, and the coarse grid's best node can lie on a narrow ridge hundreds
+of nats below the mode.  So each unit's mode is found first by a projected Newton ascent on
+``ln p(beta | d)`` (:mod:`fgbias.separation.mode`), and the first refined box is the Laplace box
+``mode +- (sqrt(2 delta) + 1) sd`` joined with the coarse nodes within ``delta`` of the mode.
+The final grid must hold the mode: its best node at most ``mode.MODE_TOL`` = 1 nat below the
+optimizer's ``ln p`` (``mode_gap``).  A unit that misses it, whose box never settles, or whose
+resolution check still fails is done again from the Laplace box alone with more doublings; if
+it still fails, :func:`run_exact` raises :class:`UnresolvedUnits` (the command line: one line
+naming the pixel, exit status 3).
+
+Truncated posteriors.  Where the posterior is cut off at a support bound without having decayed
+(``ln p`` on that face of the box within 8 of the maximum: :func:`grid.truncated_axes`), the
+trapezoid rule is only O(h^2) and the resolution check would need many doublings (a wrong
+dust model at LiteBIRD noise pushes beta_s onto its bound in hundreds of pixels: after three
+doublings the check still changed by 2e-3 to 7e-3).  Along such axes the quadrature uses
+Simpson's rule, O(h^4), on the same (odd) nodes (:func:`quadrature_log_weights`); elsewhere the
+plain trapezoid rule keeps its exponential convergence.
+
 Supports are those of :func:`fgbias.separation.model.build_model`, which clips them where two
 power laws could coincide (an improper posterior under flat amplitude priors).
 
@@ -82,8 +101,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from fgbias.errors import NumericalError
 from fgbias.separation import grid as G
 from fgbias.separation import linalg
+from fgbias.separation import mode as M
 from fgbias.separation.model import SeparationModel
 
 #: (n_coarse, n_fine) nodes per axis for D free parameters per unit (n_fine odd: the
@@ -141,6 +162,10 @@ class UnitPosterior:
     beta_mean : (U, D); beta_cov : (U, D, D)
     cmb_mean : (U, P) uK_CMB; cmb_cov : (U, P, P) uK_CMB^2
     check : (U,) the resolution check's largest relative change (see the module docstring)
+    mode_gap : (U,) ln p of the optimizer's mode minus the best node of the final grid (nats;
+        <= ``mode.MODE_TOL`` where the grid holds the mode, slightly negative is normal)
+    retried : (U,) bool, the unit was done again from the Laplace box (see :func:`_refine`)
+    failed : dict, unit -> reason, for units still unresolved (only with ``strict=False``)
     """
 
     grids: list
@@ -153,6 +178,9 @@ class UnitPosterior:
     cmb_mean: np.ndarray
     cmb_cov: np.ndarray
     check: np.ndarray
+    mode_gap: np.ndarray = None
+    retried: np.ndarray = None
+    failed: dict = field(default_factory=dict)
     n_nodes: int = 0
     settings: GridSettings | None = None
     timings: dict = field(default_factory=dict)
@@ -233,6 +261,17 @@ def _sub(a: np.ndarray, dim: int, stride: int) -> np.ndarray:
     return a[(slice(None),) + (slice(None, None, stride),) * dim] if stride > 1 else a
 
 
+def quadrature_log_weights(sm: SeparationModel, lnp: np.ndarray, lo: np.ndarray, hi: np.ndarray, n: int) -> np.ndarray:
+    """Log quadrature weights of a unit's tensor grid: the product trapezoid rule, with Simpson's
+    rule along the axes where the posterior is cut off at a support bound (:func:`grid.truncated_axes`)."""
+    lw = G.log_trapezoid_weights(lo, hi, n)
+    if n >= 3 and n % 2 == 1 and lo.shape[1]:
+        axes = G.truncated_axes(lnp, lo, hi, sm.support)
+        if axes.any():
+            lw = lw + G.simpson_log_correction(axes, n)
+    return lw
+
+
 def moments(sm: SeparationModel, ev: dict, stride: int = 1) -> dict:
     """Quadrature moments of evaluated nodes (product trapezoid rule), on every ``stride``-th node.
 
@@ -243,7 +282,7 @@ def moments(sm: SeparationModel, ev: dict, stride: int = 1) -> dict:
     u, dim = lo.shape
     n = (ev["n"] - 1) // stride + 1
     lnp = _sub(ev["lnp"], dim, stride)
-    p, log_z = G.normalized_weights(lnp, G.log_trapezoid_weights(lo, hi, n))  # (U, Gn)
+    p, log_z = G.normalized_weights(lnp, quadrature_log_weights(sm, lnp, lo, hi, n))  # (U, Gn)
     shape = (u,) + (n,) * dim
     nodes = [np.broadcast_to(x, shape).reshape(u, -1) for x in G.axis_nodes(lo, hi, n)]
     beta_mean = np.empty((u, dim))
@@ -274,6 +313,11 @@ def moments(sm: SeparationModel, ev: dict, stride: int = 1) -> dict:
 def moment_change(a: dict, b: dict) -> np.ndarray:
     """Largest change between two moment sets, per unit: in means relative to the standard
     deviation, in variances relative to the variance (CMB elements and spectral parameters)."""
+    with np.errstate(divide="ignore", invalid="ignore"):  # a degenerate grid: inf/NaN -> inf below
+        return _moment_change(a, b)
+
+
+def _moment_change(a: dict, b: dict) -> np.ndarray:
     sd = np.sqrt(np.diagonal(a["cmb_cov"], axis1=1, axis2=2))
     out = np.max(np.abs(a["cmb_mean"] - b["cmb_mean"]) / sd, axis=1)
     var_a = np.diagonal(a["cmb_cov"], axis1=1, axis2=2)
@@ -291,8 +335,74 @@ def _chunk_size(n_units: int, n_nodes: int, n_elem: int, target: int = 150_000) 
     return int(max(1, min(n_units, target // max(1, n_nodes * n_elem))))
 
 
+def _lnp_box(sm: SeparationModel, data: UnitData):
+    """``f(units, lo, hi, n)``: ln p of ``units`` on their n^D grids (the optimizer's view of the kernel)."""
+
+    def f(units, lo, hi, n):
+        return conditional_on_nodes(sm, data.take(units), lo, hi, n)[3]
+
+    return f
+
+
+def _starts(sm: SeparationModel, lnp: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Optimizer starts (U, 2, D): each unit's best coarse node and the prior mean (inside the support)."""
+    u, dim = lo.shape
+    n = lnp.shape[1]
+    best = np.argmax(np.where(np.isfinite(lnp), lnp, -np.inf).reshape(u, -1), axis=1)
+    sub = np.unravel_index(best, (n,) * dim)
+    node = np.stack([lo[:, j] + (hi[:, j] - lo[:, j]) * sub[j] / (n - 1) for j in range(dim)], axis=1)
+    sup = sm.support
+    width = sup[:, 1] - sup[:, 0]
+    prior = np.clip(sm.prior_mean, sup[:, 0] + 1e-6 * width, sup[:, 1] - 1e-6 * width)
+    return np.stack([node, np.broadcast_to(prior, (u, dim))], axis=1)
+
+
+def _seed_box(lnp_c: np.ndarray, lo: np.ndarray, hi: np.ndarray, modes: M.Modes, delta: float,
+              sup: np.ndarray, with_coarse: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The first refined box: the Laplace box about the mode, joined with the coarse nodes within
+    ``delta`` of the best ln p known (the mode's or a coarse node's), widened by one coarse cell."""
+    u, dim = lo.shape
+    half = (np.sqrt(2.0 * delta) + 1.0) * modes.sd
+    # edges snapped outwards to multiples of a power of two below sd / 2: the optimizer's end point
+    # moves with rounding (the BLAS kernel of a batch of another size, say), a snapped box does not,
+    # so the same unit gets the same grid -- and bitwise the same moments -- in any batch
+    q = np.exp2(np.floor(np.log2(np.maximum(0.5 * modes.sd, 1e-300))))
+    b_lo = np.maximum(sup[:, 0], np.floor((modes.x - half) / q) * q)
+    b_hi = np.minimum(sup[:, 1], np.ceil((modes.x + half) / q) * q)
+    if not with_coarse:
+        return b_lo, b_hi
+    flat = np.where(np.isfinite(lnp_c), lnp_c, -np.inf).reshape(u, -1)
+    top = np.maximum(flat.max(axis=1), np.where(np.isfinite(modes.lnp), modes.lnp, -np.inf))
+    keep = lnp_c > (top - delta).reshape((u,) + (1,) * dim)
+    anyk = keep.reshape(u, -1).any(axis=1)
+    n = lnp_c.shape[1]
+    for j in range(dim):
+        other = tuple(1 + a for a in range(dim) if a != j)
+        kj = keep.any(axis=other) if other else keep
+        first = np.argmax(kj, axis=1)
+        last = n - 1 - np.argmax(kj[:, ::-1], axis=1)
+        h = (hi[:, j] - lo[:, j]) / (n - 1)
+        c_lo = lo[:, j] + np.maximum(first - 1, 0) * h
+        c_hi = lo[:, j] + np.minimum(last + 1, n - 1) * h
+        b_lo[:, j] = np.where(anyk, np.minimum(b_lo[:, j], c_lo), b_lo[:, j])
+        b_hi[:, j] = np.where(anyk, np.maximum(b_hi[:, j], c_hi), b_hi[:, j])
+    # a degenerate box (a mode pinned to a bound with zero width) gets one coarse cell
+    thin = b_hi - b_lo <= 1e-12 * (sup[:, 1] - sup[:, 0])
+    cell = (hi - lo) / max(n - 1, 1)
+    b_lo = np.where(thin, np.maximum(sup[:, 0], b_lo - cell), b_lo)
+    b_hi = np.where(thin, np.minimum(sup[:, 1], b_hi + cell), b_hi)
+    return b_lo, b_hi
+
+
 def _refine(sm: SeparationModel, data: UnitData, s: GridSettings) -> dict:
-    """Adaptive refinement of one batch of units; returns moments, grids and bookkeeping."""
+    """Adaptive refinement of one batch of units; returns moments, grids and bookkeeping.
+
+    Steps: coarse grid on the support; the mode by Newton ascent (:mod:`fgbias.separation.mode`)
+    seeds the first refined box; boxes are refined while they shrink or grow; the resolution
+    check doubles the nodes where it fails.  A unit whose grid then misses the optimizer's mode,
+    whose box never settled, or whose check still fails is done again from the Laplace box alone
+    with more doublings (:func:`_retry`); the units that still fail are listed in ``failed``.
+    """
     u = data.n_units
     dim = sm.n_dim
     sup = sm.support
@@ -303,21 +413,98 @@ def _refine(sm: SeparationModel, data: UnitData, s: GridSettings) -> dict:
         ev = evaluate_nodes(sm, data, lo, hi, 1)
         mom = moments(sm, ev)
         mom.update(grids=[(np.arange(u), lo, hi, np.ascontiguousarray(ev["lnp"]))], levels=zeros,
-                   doublings=zeros.copy(), check=np.zeros(u), n_nodes=u)
+                   doublings=zeros.copy(), check=np.zeros(u), n_nodes=u, mode_gap=np.zeros(u),
+                   retried=np.zeros(u, dtype=bool), failed={})
         return mom
     ev = evaluate_nodes(sm, data, lo, hi, s.n_coarse)
-    n_nodes = u * s.n_coarse**dim
+    lnp_c = np.ascontiguousarray(ev["lnp"])
+    modes = M.find_modes(_lnp_box(sm, data), _starts(sm, lnp_c, lo, hi), sup)
+    seed_lo, seed_hi = _seed_box(lnp_c, lo, hi, modes, s.delta, sup)
+    out = _locate_and_integrate(sm, data, s, seed_lo, seed_hi, s.max_doublings)
+    out["n_nodes"] += u * s.n_coarse**dim + int(np.sum(modes.iterations)) * (3**dim + 1)
+    retried = np.zeros(u, dtype=bool)
+    bad = _failures(out, modes, s)
+    if bad:
+        idx = np.array(sorted(bad), dtype=int)
+        retried[idx] = True
+        b_lo, b_hi = _seed_box(lnp_c[idx], lo[idx], hi[idx], _take_modes(modes, idx), s.delta, sup, with_coarse=False)
+        again = _locate_and_integrate(sm, data.take(idx), s, b_lo, b_hi, s.max_doublings + (2 if dim < 3 else 1))
+        _merge(out, again, idx)
+    out["mode_gap"] = modes.lnp - out["grid_max"]
+    out["retried"] = retried
+    out["failed"] = _failures(out, modes, s)
+    return out
+
+
+def _take_modes(modes: M.Modes, idx: np.ndarray) -> M.Modes:
+    return M.Modes(modes.x[idx], modes.lnp[idx], modes.sd[idx], modes.converged[idx], modes.iterations[idx])
+
+
+def _failures(out: dict, modes: M.Modes, s: GridSettings) -> dict[int, str]:
+    """Units whose result is not reliable, with the reason (one line each)."""
+    bad: dict[int, str] = {}
+    gap = modes.lnp - out["grid_max"]
+    for k in np.flatnonzero(out["unsettled"]):
+        bad[int(k)] = f"its grid box did not settle in {s.max_levels} refinements"
+    for k in np.flatnonzero(np.isfinite(modes.lnp) & (gap > M.MODE_TOL)):
+        bad[int(k)] = (f"its grid's best node lies {gap[k]:.3g} nats below the mode an optimizer finds "
+                       f"at {np.array2string(modes.x[k], precision=5)}")
+    for k in np.flatnonzero(~(out["check"] <= s.check_tol)):
+        bad.setdefault(int(k), f"the resolution check still changes its moments by {out['check'][k]:.2g} "
+                               f"(tolerance {s.check_tol:g}) after {int(out['doublings'][k])} doublings")
+    return bad
+
+
+def _merge(out: dict, again: dict, idx: np.ndarray) -> None:
+    """Put the results of units ``idx`` done again into ``out`` (their old grids are dropped)."""
+    for key in ("log_evidence", "chi2_mean", "beta_mean", "beta_cov", "cmb_mean", "cmb_cov", "levels",
+                "doublings", "check", "grid_max", "unsettled"):
+        out[key][idx] = again[key]
+    gone = set(int(i) for i in idx)
+    grids = []
+    for units, glo, ghi, glnp in out["grids"]:
+        keep = np.array([int(v) not in gone for v in units], dtype=bool)
+        if keep.any():
+            grids.append((units[keep], glo[keep], ghi[keep], glnp[keep]))
+    for units, glo, ghi, glnp in again["grids"]:
+        grids.append((idx[units], glo, ghi, glnp))
+    # one group per grid size, units in increasing order
+    by_n: dict = {}
+    for g in grids:
+        by_n.setdefault(g[3].shape[1:], []).append(g)
+    merged = []
+    for _, gs in sorted(by_n.items()):
+        units = np.concatenate([g[0] for g in gs])
+        order = np.argsort(units, kind="stable")
+        merged.append(tuple(np.concatenate([g[i] for g in gs])[order] for i in range(4)))
+    out["grids"] = merged
+    out["n_nodes"] += again["n_nodes"]
+
+
+def _locate_and_integrate(sm: SeparationModel, data: UnitData, s: GridSettings, seed_lo: np.ndarray,
+                          seed_hi: np.ndarray, max_doublings: int) -> dict:
+    """Refinement from the seed boxes, moments, and resolution doublings (one batch of units)."""
+    u = data.n_units
+    dim = sm.n_dim
+    sup = sm.support
+    zeros = np.zeros(u, dtype=int)
+    lo, hi = seed_lo.copy(), seed_hi.copy()
+    n_nodes = 0
     levels = zeros.copy()
     # locate: boxes that shrink or grow are evaluated again (every unit at least once on n_fine)
-    lnp = np.ascontiguousarray(ev["lnp"])
+    lnp = None
     keep_ev: list = []  # (indices, evaluation) of the units' final grids, later pieces win
-    for level in range(1, s.max_levels + 1):
-        new_lo, new_hi, grew = G.threshold_box(lnp, lo, hi, s.delta, sup)
+    unsettled = np.zeros(u, dtype=bool)
+    for level in range(1, s.max_levels + 2):
         if level == 1:
-            need = np.ones(u, dtype=bool)
+            new_lo, new_hi, need = lo, hi, np.ones(u, dtype=bool)
         else:
+            new_lo, new_hi, grew = G.threshold_box(lnp, lo, hi, s.delta, sup)
             need = grew | np.any(new_hi - new_lo < s.shrink * (hi - lo), axis=1)
         if not need.any():
+            break
+        if level == s.max_levels + 1:  # still moving after the last allowed refinement
+            unsettled = need
             break
         idx = np.flatnonzero(need)
         sub = evaluate_nodes(sm, data.take(idx), new_lo[idx], new_hi[idx], s.n_fine)
@@ -336,6 +523,7 @@ def _refine(sm: SeparationModel, data: UnitData, s: GridSettings) -> dict:
     out = None
     check = np.zeros(u)
     doublings = zeros.copy()
+    grid_max = np.full(u, -np.inf)
     groups_lnp = {}
     for k, (idx, sub) in enumerate(keep_ev):
         mine = final[idx] == k
@@ -351,11 +539,12 @@ def _refine(sm: SeparationModel, data: UnitData, s: GridSettings) -> dict:
         for key, v in mom.items():
             out[key][units] = v
         check[units] = moment_change(mom, half)
+        grid_max[units] = _grid_max(ev_k["lnp"])
         groups_lnp.setdefault(s.n_fine, []).append((units, ev_k["lnp"]))
     # resolution doublings (n -> 2n - 1 on the same box) where the check fails
     n_cur = s.n_fine
-    for dbl in range(1, s.max_doublings + 1):
-        bad = np.flatnonzero(check > s.check_tol)
+    for dbl in range(1, max_doublings + 1):
+        bad = np.flatnonzero(~(check <= s.check_tol))
         if bad.size == 0:
             break
         n_new = 2 * n_cur - 1
@@ -366,6 +555,7 @@ def _refine(sm: SeparationModel, data: UnitData, s: GridSettings) -> dict:
         for key, v in mom.items():
             out[key][bad] = v
         check[bad] = moment_change(mom, prev)
+        grid_max[bad] = _grid_max(sub["lnp"])
         doublings[bad] = dbl
         groups_lnp.setdefault(n_new, []).append((bad, np.ascontiguousarray(sub["lnp"])))
         n_cur = n_new
@@ -382,8 +572,15 @@ def _refine(sm: SeparationModel, data: UnitData, s: GridSettings) -> dict:
             continue
         lnp_g = np.stack([owner[int(k)][1][owner[int(k)][2]] for k in units])
         grids.append((units, lo[units], hi[units], lnp_g))
-    out.update(grids=grids, levels=levels, doublings=doublings, check=check, n_nodes=n_nodes)
+    out.update(grids=grids, levels=levels, doublings=doublings, check=check, n_nodes=n_nodes,
+               grid_max=grid_max, unsettled=unsettled)
     return out
+
+
+def _grid_max(lnp: np.ndarray) -> np.ndarray:
+    u = lnp.shape[0]
+    flat = np.where(np.isfinite(lnp), lnp, -np.inf).reshape(u, -1)
+    return flat.max(axis=1)
 
 
 def _threads() -> int:
@@ -393,19 +590,36 @@ def _threads() -> int:
     return min(thread_count(), 8)
 
 
+class UnresolvedUnits(NumericalError):
+    """Units whose posterior the grid could not resolve (``failed``: unit index -> reason)."""
+
+    def __init__(self, failed: dict[int, str]) -> None:
+        self.failed = dict(sorted(failed.items()))
+        k, why = next(iter(self.failed.items()))
+        more = f" (and {len(self.failed) - 1} more units)" if len(self.failed) > 1 else ""
+        super().__init__(f"the exact sampler could not resolve unit {k}{more}: {why}")
+
+
 def run_exact(sm: SeparationModel, data: UnitData, settings: GridSettings | None = None,
-              chunk: int | None = None) -> UnitPosterior:
-    """The exact posterior of every unit (moments by quadrature), processed in chunks of units."""
+              chunk: int | None = None, strict: bool = True) -> UnitPosterior:
+    """The exact posterior of every unit (moments by quadrature), processed in chunks of units.
+
+    With ``strict`` (the default) a unit that the grid could not resolve even after its retry
+    (:func:`_refine`) raises :class:`UnresolvedUnits`; otherwise the failures are listed in
+    ``UnitPosterior.failed`` (diagnostic scripts).
+    """
     s = settings or GridSettings.default(sm.n_dim)
     t0 = time.perf_counter()
     u, p_el = data.n_units, data.n_elem
     dim = sm.n_dim
     if chunk is None:
         chunk = _chunk_size(u, max(s.n_fine, s.n_coarse) ** dim, max(p_el, sm.n_amp))
-    keys = ("levels", "doublings", "log_evidence", "chi2_mean", "beta_mean", "beta_cov", "cmb_mean", "cmb_cov", "check")
+    keys = ("levels", "doublings", "log_evidence", "chi2_mean", "beta_mean", "beta_cov", "cmb_mean", "cmb_cov", "check",
+            "mode_gap", "retried")
     parts = {k: [] for k in keys}
     grids: dict = {}
     n_nodes = 0
+    failed: dict[int, str] = {}
     starts = list(range(0, u, chunk))
 
     def work(start):
@@ -435,11 +649,14 @@ def run_exact(sm: SeparationModel, data: UnitData, settings: GridSettings | None
         for units, lo, hi, lnp in res["grids"]:
             grids.setdefault(lnp.shape[1:], []).append((units + start, lo, hi, lnp))
         n_nodes += res["n_nodes"]
+        failed.update({start + k: why for k, why in res["failed"].items()})
+    if failed and strict:
+        raise UnresolvedUnits(failed)
     cat = {k: np.concatenate(v) for k, v in parts.items()}
     groups = [GridGroup(np.concatenate([g[0] for g in gs]), np.concatenate([g[1] for g in gs]),
                         np.concatenate([g[2] for g in gs]), np.concatenate([g[3] for g in gs]))
               for _, gs in sorted(grids.items())]
-    return UnitPosterior(grids=groups, n_nodes=n_nodes, settings=s,
+    return UnitPosterior(grids=groups, n_nodes=n_nodes, settings=s, failed=failed,
                          timings={"grid_s": time.perf_counter() - t0}, **cat)
 
 
@@ -510,7 +727,7 @@ def cmb_cdf(sm: SeparationModel, data: UnitData, post: UnitPosterior, x: np.ndar
             sl = slice(start, min(g.index.size, start + 256))
             idx = g.index[sl]
             ev = evaluate_nodes(sm, data.take(idx), g.lo[sl], g.hi[sl], g.n if dim else 1)
-            p, _ = G.normalized_weights(ev["lnp"], G.log_trapezoid_weights(g.lo[sl], g.hi[sl], g.n if dim else 1))
+            p, _ = G.normalized_weights(ev["lnp"], quadrature_log_weights(sm, ev["lnp"], g.lo[sl], g.hi[sl], g.n if dim else 1))
             cm = ev["cm"].reshape(idx.size, p.shape[1], -1)
             cv = ev["cv"].reshape(idx.size, p.shape[1], -1)
             ok = p > 0

@@ -55,7 +55,8 @@ def trapezoid_1d(n: int) -> np.ndarray:
     is lost by any end correction, whose weights perturb nodes where a coarse-grid Gaussian
     has not decayed yet.  Where a prior bound truncates the posterior with non-negligible
     density the rule is O(h^2), and the resolution check of :mod:`fgbias.separation.exact`
-    refines the grid.
+    refines the grid -- and where that cut-off is at a support bound the moments use Simpson's
+    weights on that axis instead (:func:`simpson_log_correction`).
     """
     w = np.ones(n)
     if n > 1:
@@ -89,6 +90,54 @@ def log_trapezoid_weights(lo: np.ndarray, hi: np.ndarray, n: int) -> np.ndarray:
         shape = [1] * (dim + 1)
         shape[1 + j] = n
         out = out + np.log(h).reshape((u,) + (1,) * dim) + lw1.reshape(shape)
+    return out
+
+
+def truncated_axes(lnp: np.ndarray, lo: np.ndarray, hi: np.ndarray, support: np.ndarray,
+                   delta: float = 8.0) -> np.ndarray:
+    """(U, D) bool: the box edge on axis j lies on a support bound where the posterior has not
+    decayed (its largest ``ln p`` on that face is within ``delta`` of the unit's maximum).
+
+    There the integrand is cut off with a finite value and the trapezoid rule is only O(h^2)
+    (a wrong model at high signal-to-noise drives indices onto the bounds); see
+    :func:`simpson_log_correction`.  ``delta = 8``: below a relative density e^-8 = 3e-4 at the
+    cut, the trapezoid rule's O(h^2) term ``(h^2/12) f'(b)`` is below 1e-5 of the integral for
+    nodes at sigma / 3, far inside the resolution check's 1e-3 -- a prior-dominated posterior,
+    whose Gaussian prior is cut at 5 sigma (e^-12.5), keeps the exponentially convergent rule.
+    """
+    u, dim = lo.shape
+    n = lnp.shape[1]
+    flat = np.where(np.isfinite(lnp), lnp, -np.inf)
+    top = flat.reshape(u, -1).max(axis=1)
+    out = np.zeros((u, dim), dtype=bool)
+    for j in range(dim):
+        tol = 1e-9 * (support[j, 1] - support[j, 0])
+        other = tuple(1 + a for a in range(dim) if a != j)
+        for edge, bound, at in ((0, support[j, 0], lo[:, j]), (n - 1, support[j, 1], hi[:, j])):
+            face = np.take(flat, edge, axis=1 + j)
+            fmax = face.reshape(u, -1).max(axis=1) if other else face
+            out[:, j] |= (np.abs(at - bound) <= tol) & (fmax > top - delta)
+    return out
+
+
+def simpson_log_correction(axes: np.ndarray, n: int) -> np.ndarray:
+    """(U, n, ..., n) log of Simpson's weights over the trapezoid's on the flagged ``axes`` (U, D).
+
+    Simpson's rule (``h/3 [1, 4, 2, 4, ..., 4, 1]``, ``n`` odd) is O(h^4) where the integrand is
+    cut off at a bound, where the trapezoid rule (``h [1/2, 1, ..., 1, 1/2]``) is O(h^2); the
+    ratio is 2/3 on even nodes and 4/3 on odd ones.  Used only on truncated axes: where the
+    integrand has decayed at both edges the trapezoid rule converges exponentially and an
+    alternating weight would spoil that.  Zero (no change) for even ``n``.
+    """
+    u, dim = axes.shape
+    out = np.zeros((u,) + (1,) * dim)
+    if n < 3 or n % 2 == 0:
+        return out
+    c = np.where(np.arange(n) % 2 == 0, np.log(2.0 / 3.0), np.log(4.0 / 3.0))
+    for j in range(dim):
+        shape = [1] * (dim + 1)
+        shape[1 + j] = n
+        out = out + np.where(axes[:, j].reshape((u,) + (1,) * dim), c.reshape(shape), 0.0)
     return out
 
 

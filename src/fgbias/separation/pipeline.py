@@ -18,7 +18,7 @@ from dataclasses import replace
 import numpy as np
 
 from fgbias.config import ModelConfig
-from fgbias.errors import ConfigError, MapError
+from fgbias.errors import ConfigError, MapError, NumericalError
 from fgbias.observation import Observation
 from fgbias.products import CMBCovariance, CMBProduct
 from fgbias.seeds import stream
@@ -107,6 +107,53 @@ def _beta_maps(sm: SeparationModel, geom: Geometry, mean: np.ndarray, var: np.nd
 #: A unit's index is "at a bound" when its posterior mean is within this many prior sigmas of a
 #: support bound (issue 9: a run-away patch sits there with a tiny posterior width).
 NEAR_BOUND_SIGMA = 1.0
+
+
+#: A unit whose chi^2 has a p-value below this (for its number of data) is reported as a misfit.
+MISFIT_P = 1e-6
+
+
+def goodness_of_fit(geom: Geometry, chi2: np.ndarray, n_data: int) -> dict:
+    """Per-unit and total goodness of fit of the separation (the posterior-mean chi^2 of each unit).
+
+    A unit's chi^2 is compared with a chi^2 distribution of ``n_data`` degrees of freedom (its
+    expectation for a model that matches the sky, within the few free indices); the total with
+    its expectation ``U n_data`` and scatter ``sqrt(2 U n_data)``.  A misfit is not a numerical
+    failure -- a wrong foreground model at high signal-to-noise is what a mismatch study measures --
+    so it is recorded and named in the summary line, not an error; a grid that loses a unit's
+    mode is an error (:class:`fgbias.separation.exact.UnresolvedUnits`).
+    """
+    from scipy.stats import chi2 as chi2_dist
+
+    chi2 = np.asarray(chi2, dtype=float)
+    u = chi2.size
+    p = chi2_dist.sf(chi2, n_data)
+    bad = np.flatnonzero(p < MISFIT_P)
+    total = float(np.sum(chi2))
+    out = {"chi2_total": total, "chi2_total_expected": float(u * n_data),
+           "chi2_total_excess_sigma": float((total - u * n_data) / np.sqrt(2.0 * u * n_data)) if u else 0.0,
+           "misfit_p_threshold": MISFIT_P, "units_misfit": int(bad.size)}
+    if bad.size:
+        k = int(bad[np.argmax(chi2[bad])])
+        out["worst_unit"] = {"unit": k, "where": unit_name(geom, k), "chi2": float(chi2[k]), "n_data": int(n_data)}
+    return out
+
+
+def unit_name(geom: Geometry, unit: int) -> str:
+    """``'pixel 1504 (Q)'``, ``'patch 3 (Q/U)'``: where a unit is on the sky (RING indices)."""
+    patch = int(geom.unit_patch[unit])
+    st = int(geom.unit_stokes[unit])
+    stokes = "Q/U" if st < 0 else "QU"[st]
+    if geom.nside_beta == geom.nside:
+        return f"pixel {int(geom.patch_pixels[patch, 0])} ({stokes})"
+    return f"patch {patch} of Nside_beta {geom.nside_beta} ({stokes})"
+
+
+def unresolved_message(geom: Geometry, failed: dict[int, str]) -> str:
+    """One line for the units the exact sampler could not resolve (the first one named)."""
+    k, why = next(iter(sorted(failed.items())))
+    more = f"; {len(failed) - 1} more units failed too" if len(failed) > 1 else ""
+    return f"the exact sampler could not resolve the posterior of {unit_name(geom, k)}: {why}{more}"
 
 
 def near_bound(sm: SeparationModel, geom: Geometry, beta_mean: np.ndarray) -> dict:
@@ -199,7 +246,10 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
     post = None
     if sampler == "exact" or sm.n_dim <= MAX_EXACT_DIM:
         t0 = time.perf_counter()
-        post = E.run_exact(sm, data, grid)
+        try:
+            post = E.run_exact(sm, data, grid)
+        except E.UnresolvedUnits as exc:
+            raise NumericalError(unresolved_message(geom, exc.failed)) from None
         timings["exact_moments_s"] = time.perf_counter() - t0
         s = post.settings
         grid_info.update(n_coarse=s.n_coarse, n_fine=s.n_fine, delta_lnp=s.delta, shrink=s.shrink,
@@ -210,6 +260,8 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
                          resolution_doublings=np.bincount(post.doublings).tolist())
         diagnostics["grid_check_max"] = float(np.max(post.check)) if post.check.size else 0.0
         diagnostics["grid_check_units_above_tol"] = int(np.sum(post.check > post.settings.check_tol))
+        diagnostics["mode_gap_max"] = float(np.max(post.mode_gap)) if post.mode_gap.size else 0.0
+        diagnostics["units_retried"] = int(np.sum(post.retried))
         diagnostics["log_evidence_method"] = "quadrature on the exact sampler's grid"
     if sampler == "exact":
         mean_u, cov_u = post.cmb_mean, post.cmb_cov
@@ -276,9 +328,13 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
             diagnostics.setdefault("handoffs_skipped", []).append(name)
             continue
         ctx = HandoffContext(stream(seed, "handoff", 0, name), ref_units, sim_draws)
-        handoff_cov[name] = _covariance(geom, h.compute(sm, data, post, ctx))
+        try:
+            handoff_cov[name] = _covariance(geom, h.compute(sm, data, post, ctx))
+        except E.UnresolvedUnits as exc:  # a simulated separation of response_sim
+            raise NumericalError(f"hand-off {name}: " + unresolved_message(geom, exc.failed)) from None
     timings["handoffs_s"] = time.perf_counter() - t0
     diagnostics.update(near_bound(sm, geom, beta_mean))
+    diagnostics.update(goodness_of_fit(geom, chi2, len(sm.channel_names) * geom.n_elem))
     bm, bs, units = _beta_maps(sm, geom, beta_mean, beta_var)
     timings["total_s"] = time.perf_counter() - t_start
     return SeparationResult(cmb=product, beta_mean=bm, beta_std=bs, param_units=units, chi2=chi2, log_evidence=log_z,

@@ -93,11 +93,11 @@ def _unit_response(sm: SeparationModel, data, lo: np.ndarray, hi: np.ndarray, n:
     thread, the old einsum form beside it).
     """
     u, dim = lo.shape
-    from fgbias.separation.exact import conditional_on_nodes
+    from fgbias.separation.exact import conditional_on_nodes, quadrature_log_weights
 
     shape = (u,) + (n,) * dim
     cols, cond, _, lnp = conditional_on_nodes(sm, data, lo, hi, n)
-    p, _ = G.normalized_weights(lnp, G.log_trapezoid_weights(lo, hi, n))  # (U, Gn)
+    p, _ = G.normalized_weights(lnp, quadrature_log_weights(sm, lnp, lo, hi, n))  # (U, Gn)
     gn = p.shape[1]
     ok = p > 0
     some_bad = not bool(ok.all())

@@ -13,6 +13,12 @@ depend on E and B only, so the TE correlation does not affect them.
 The scalar and tensor parts are drawn from separate streams and added,
 ``a = sqrt(C_s) z_s + sqrt(r C_t) z_t``, so r = 0 and r = 0.1 skies of the same seed share
 their scalar CMB exactly.
+
+Lensing amplitude ``A_lens`` (issue 21): the scalar B coefficients are drawn from
+``A_lens C_l^BB`` (the lensed scalar BB, :func:`fgbias.spectra.scalar_tensor` with ``a_lens``),
+E unchanged.  The normal deviates do not depend on it, so skies of one seed and different
+``A_lens`` differ only by the factor ``sqrt(A_lens)`` on their scalar B modes.  The pixel
+likelihood builds its signal covariance from the same function and value.
 """
 
 from __future__ import annotations
@@ -57,10 +63,12 @@ def cmb_realization(
     realization: int = 0,
     tau: float = 0.1,
     lmax: int | None = None,
+    a_lens: float = 1.0,
 ) -> np.ndarray:
-    """The CMB Q/U map (2, npix), uK_CMB, of stream (seed, realization) for this r and tau."""
+    """The CMB Q/U map (2, npix), uK_CMB, of stream (seed, realization) for this r, tau and
+    lensing amplitude ``a_lens`` (scalar BB times ``a_lens``; 1 = no delensing)."""
     lmax = lmax_for_nside(nside) if lmax is None else lmax
-    scalar, tensor = scalar_tensor(tau)
+    scalar, tensor = scalar_tensor(tau, a_lens=a_lens)
     rng_s = stream(seed, "cmb_scalar", realization)
     alm_e = gaussian_alm(scalar.ee, lmax, rng_s)
     alm_b = gaussian_alm(scalar.bb, lmax, rng_s)

@@ -124,7 +124,8 @@ def simulate(case: CaseConfig, r: float, seed: int, nside: int | None = None, re
                                        t.latitude_scale, t.latitude_floor)
     models = build_foregrounds(sim, templates, nside)
 
-    cmb = (cmb_realization(nside, r, seed, realization, tau=sim.cmb.tau, lmax=lmax_for_nside(nside))
+    cmb = (cmb_realization(nside, r, seed, realization, tau=sim.cmb.tau, lmax=lmax_for_nside(nside),
+                           a_lens=sim.cmb.a_lens)
            if sim.cmb.enabled else np.zeros((2, npix)))
     freqs = np.array(instrument.freqs_ghz)
     to_cmb = rj_to_cmb(freqs)
@@ -140,7 +141,8 @@ def simulate(case: CaseConfig, r: float, seed: int, nside: int | None = None, re
     for comp in components.values():
         maps = maps + comp
     obs = Observation(channels=instrument.channels, maps=maps, sigma=sigma, mask=make_mask(sim.mask, nside),
-                      meta={"case": case.id, "r": r, "seed": seed, "realization": realization})
+                      meta={"case": case.id, "r": r, "tau": sim.cmb.tau, "a_lens": sim.cmb.a_lens, "seed": seed,
+                            "realization": realization})
     return SimulatedSky(case=case, r=float(r), seed=int(seed), realization=int(realization), observation=obs,
                         cmb=cmb, components=components, noise=noise, parameters=spectral_truth(models, npix))
 
@@ -215,10 +217,14 @@ def write_simulation(sky: SimulatedSky, out: str | Path, overwrite: bool = False
         write_json(tmp / "noise.json", noise_table(obs.channels, obs.sigma))
         run = {"r": sky.r, "seed": sky.seed, "realization": sky.realization}
         (tmp / "config.resolved.toml").write_text(dump_toml(sky.case, extra=run))
+        cmb = sky.case.simulation.cmb
         write_json(tmp / "provenance.json", provenance(
             seeds={"seed": sky.seed, "realization": sky.realization,
                    "streams": "SeedSequence(seed, spawn_key=(stream, realization, crc32(channel)))"},
-            case=sky.case.id, r=sky.r, nside=sky.nside))
+            case=sky.case.id, r=sky.r, nside=sky.nside,
+            # the CMB's truth (also in config.resolved.toml, [simulation.cmb]): fgbias likelihood
+            # takes its default --a-lens from here
+            cmb={"enabled": cmb.enabled, "r": sky.r, "tau": cmb.tau, "a_lens": cmb.a_lens}))
     return out
 
 

@@ -30,6 +30,9 @@ def paper_cmd(
     no_tau: Annotated[bool, typer.Option("--no-tau", help="skip the tau likelihood (r-only ensembles)")] = False,
     r_inputs: Annotated[Optional[str], typer.Option("--r-inputs", help="comma-separated input r of the skies (default 0,0.1)",
                                                     show_default=False)] = None,
+    instrument: Annotated[Optional[str], typer.Option("--instrument", help="observe every case with these presets or "
+                                                      "TOML files, comma-separated (e.g. litebird; default: the cases' own, Planck)",
+                                                      show_default=False)] = None,
 ) -> None:
     """Run every case of the paper's Table 1 for r = 0 and 0.1: table, figures, report."""
     from fgbias.config import CASE_ORDER
@@ -52,6 +55,10 @@ def paper_cmd(
             raise ConfigError(f"--r-inputs must be one or more values in [0, 10), got {r_inputs!r}")
     if noise is not None:
         kw["noise"] = tuple(n.strip() for n in noise.split(",") if n.strip())
+    if instrument is not None:
+        kw["instrument"] = tuple(n.strip() for n in instrument.split(",") if n.strip())
+        if not kw["instrument"]:
+            raise ConfigError("--instrument needs one or more presets or TOML files")
     if nside is not None:
         kw["nside"] = nside
     cfg = quick_config(**kw) if quick else StudyConfig(**kw)

@@ -17,6 +17,8 @@ For every (case, input r, hand-off) of a study with N realizations (``fgbias pap
     for r_in > 0: with the prior r >= 0 a central interval never contains 0), and the same for
     the likelihood-ratio intervals (``lr_coverage68``, ``lr_coverage95``, any r_in); binomial
     standard error at the nominal rate ``sqrt(p (1 - p) / N)``;
+``r_upper95``, ``r_upper95_se``
+    (r_in = 0) mean 95% upper limit on r (flat prior r >= 0) and its standard error;
 ``spurious_2sigma``
     (r_in = 0) fraction of realizations with a 2-sigma detection (``detection_sigma >= 2``, the
     lower end of the 95% likelihood-ratio interval above 0), nominally 2.3% for a Gaussian
@@ -82,6 +84,10 @@ def cell_statistics(r_in: float, summaries: list[dict], diagnostics: list[dict])
     if r_in == 0:
         out["spurious_2sigma"], out["spurious_2sigma_se"] = rate([s["detection_sigma"] >= 2.0 for s in summaries],
                                                                   SPURIOUS_MAX)
+        # the 95% upper limit a null sky gives (flat prior r >= 0), to set beside a requirement
+        # such as LiteBIRD's delta r < 0.001
+        out["r_upper95"], out["r_upper95_se"], out["r_upper95_scatter"] = _mean_se(
+            [s["upper95"] for s in summaries])
     out["chi2_per_n"], out["chi2_per_n_se"], out["chi2_per_n_scatter"] = _mean_se([d["chi2_per_n"] for d in diagnostics])
     out["chi2_per_n_expected_sd"] = diagnostics[0]["chi2_per_n_expected_sd"]
     out["z2_mean"] = float(np.mean([d["z2_mean"] for d in diagnostics]))
@@ -130,6 +136,14 @@ def _f(v, fmt="{:.3f}") -> str:
     return "—" if v is None else fmt.format(v)
 
 
+def _r_format(sigma: float) -> str:
+    """Decimals for r values: two significant digits of the posterior width, at least four
+    (0.0312 at Planck noise, 0.000391 at LiteBIRD's)."""
+    if not (sigma > 0 and math.isfinite(sigma)):
+        return "{:.4f}"
+    return "{:.%df}" % max(4, 1 - math.floor(math.log10(sigma)))
+
+
 def _handoff(s: dict) -> str:
     """The hand-off asked for, and the one used where they differ (``auto -> response_sim``)."""
     used = s.get("handoff", s["noise"])
@@ -139,16 +153,17 @@ def _handoff(s: dict) -> str:
 def ensemble_markdown(stats: list[dict]) -> str:
     """The ensemble statistics as two Markdown tables (r, then the residuals by foreground S/N)."""
     lines = ["| case | r_in | hand-off | N | <r> ± SE | scatter | <σ> | bias/σ | <r_ML> ± SE | 68% cov. | 95% cov. "
-             "| LR 68% | spurious 2σ | χ²/n ± SE | checks |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| LR 68% | spurious 2σ | 95% UL | χ²/n ± SE | checks |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in stats:
         checks = ", ".join(f"{k} {'✓' if v else '✗'}" for k, v in s["checks"].items())
+        rf = _r_format(s["sigma_mean"])
         lines.append(
             f"| {s['case']} | {s['r_input']:g} | {_handoff(s)} | {s['realizations']} "
-            f"| {s['r_mean']:.4f} ± {_f(s['r_mean_se'], '{:.4f}')} | {_f(s['r_scatter'], '{:.4f}')} | {s['sigma_mean']:.4f} "
-            f"| {s['bias_in_sigma']:+.2f} | {s['r_ml']:.4f} ± {_f(s['r_ml_se'], '{:.4f}')} "
+            f"| {rf.format(s['r_mean'])} ± {_f(s['r_mean_se'], rf)} | {_f(s['r_scatter'], rf)} | {rf.format(s['sigma_mean'])} "
+            f"| {s['bias_in_sigma']:+.2f} | {rf.format(s['r_ml'])} ± {_f(s['r_ml_se'], rf)} "
             f"| {_f(s.get('coverage68'), '{:.2f}')} | {_f(s.get('coverage95'), '{:.2f}')} | {s['lr_coverage68']:.2f} "
-            f"| {_f(s.get('spurious_2sigma'), '{:.2f}')} | {s['chi2_per_n']:.4f} ± {_f(s['chi2_per_n_se'], '{:.4f}')} "
+            f"| {_f(s.get('spurious_2sigma'), '{:.2f}')} | {_f(s.get('r_upper95'), rf)} | {s['chi2_per_n']:.4f} ± {_f(s['chi2_per_n_se'], '{:.4f}')} "
             f"| {checks} |")
     edges = stats[0]["z2_bins"] if stats else []
     head = " | ".join(f"S/N {b['snr_lo']:g}-{b['snr_hi']:g}" for b in edges)

@@ -4,16 +4,20 @@
   (Fig. 4), ``r_mitigation.png`` (Fig. 5): posteriors of r of mismatch cases against their
   baseline, for input r = 0 and r = 0.1 (realization 0), with our and the paper's mean +- sigma
   (or 95% upper limit) as markers above the curves; a panel is drawn only for cases that ran;
+  its r axis is the paper's 0 to 0.4, widened where a posterior (to 1e-3 of its peak) or a
+  marker reaches beyond it (:func:`r_axis_max`);
 * ``beta_s_maps.png`` (Fig. 6): the true synchrotron index beside its posterior mean and
   standard deviation for F, F2 and F3;
 * ``frequency_rms.png`` (Fig. 3) and ``frequency_rms_ff_sd.png`` (Fig. 7): rms over the
   unmasked sky of each foreground component against frequency, in uK_RJ, with the rms of the
-  CMB E-mode (tau = 0.1) and B-mode (r = 0.1) signals.
+  CMB E-mode (tau = 0.1) and B-mode (r = 0.1) signals; the paper's rms range, widened where a
+  curve (down to 1e-3 of its peak) leaves it (:func:`log_axis_range`).
 """
 
 from __future__ import annotations
 
 import io
+import math
 from pathlib import Path
 
 import matplotlib
@@ -44,6 +48,56 @@ PANELS = {
 }
 BASELINES = ("1", "2")
 
+#: The paper's r axis in Figs. 1, 2, 4 and 5: 0 to 0.4.
+PAPER_R_MAX = 0.4
+#: A curve is kept on its panel out to where it has fallen to this fraction of its peak.
+TAIL_FRACTION = 1e-3
+
+
+def r_axis_max(curves, markers=(), paper_max: float = PAPER_R_MAX, tail: float = TAIL_FRACTION,
+               step: float = 0.1) -> float:
+    """Upper end of a panel's r axis (its lower end is r = 0).
+
+    ``curves``: ``(r, posterior)`` pairs; each must be shown out to the largest r where it is
+    still ``tail`` of its peak. ``markers``: r values that must be on the panel (means,
+    mean + sigma, 95% limits, the input r). The paper's ``paper_max`` where it holds all of
+    them; else the next multiple of ``step`` that leaves 3% of room beyond the farthest.
+    """
+    need = 0.0
+    for x, p in curves:
+        x, p = np.asarray(x, dtype=float), np.asarray(p, dtype=float)
+        ok = np.isfinite(x) & np.isfinite(p)
+        if not ok.any() or not np.max(p[ok]) > 0:
+            continue
+        x, p = x[ok], p[ok]
+        need = max(need, float(np.max(x[p >= tail * np.max(p)])))
+    for m in markers:
+        if m is not None and math.isfinite(m):
+            need = max(need, float(m))
+    if need <= paper_max:
+        return paper_max
+    return step * math.ceil(round(need * 1.03 / step, 9))
+
+
+def log_axis_range(curves, paper: tuple[float, float], tail: float = TAIL_FRACTION) -> tuple[float, float]:
+    """Limits of a logarithmic axis: the paper's ``paper`` range, widened (to the next factor of
+    1.5 beyond the data) where a curve's peak lies above it or the curve, down to ``tail`` of its
+    peak, below it (a curve that falls steeply, such as spinning dust above 100 GHz, may leave
+    the panel below that)."""
+    lo, hi = paper
+    for y in curves:
+        y = np.asarray(y, dtype=float)
+        y = y[np.isfinite(y) & (y > 0)]
+        if not y.size:
+            continue
+        peak = float(y.max())
+        floor = max(float(y.min()), tail * peak)
+        if peak > hi:
+            hi = 1.5 * peak
+        if floor < lo:
+            lo = floor / 1.5
+    return lo, hi
+
 
 def _cell_index(cells):
     return {(c.case, c.r, c.realization): c for c in cells}
@@ -62,6 +116,7 @@ def _paper_r(case_id: str, r_in: float) -> tuple[float | None, float | None, flo
 def _plot_curves(ax, idx, results, cases, r_in, title):
     """Posteriors of r (ours, curves) with ours and the paper's mean +- sigma (or 95% limit) above them."""
     n = 0
+    shown, markers = [], [r_in]  # what the r axis must hold
     for cid in cases:
         cell = idx.get((cid, r_in, 0))
         if cell is None:
@@ -71,14 +126,18 @@ def _plot_curves(ax, idx, results, cases, r_in, title):
         x, p = curve["r"][keep], curve["posterior"][keep]
         style = "-" if cid in BASELINES else "--"
         (line,) = ax.plot(x, p / p.max(), style, label=f"test {cid}")
+        shown.append((x, p))
         color = line.get_color()
         y = 1.10 + 0.12 * n
         ours = results[cell.like_r.key].summary
         ax.errorbar([ours["mean"]], [y], xerr=[[ours["sigma"]]], fmt="o", color=color, ms=4, capsize=2, lw=1)
+        markers += [ours["mean"], ours["mean"] + ours["sigma"]]
         pm, ps, pu = _paper_r(cid, r_in)
         if pm is not None and ps is not None:
             ax.errorbar([pm], [y + 0.05], xerr=[[ps]], fmt="D", mfc="white", color=color, ms=4, capsize=2, lw=1)
+            markers += [pm, pm + ps]
         elif pu is not None:
+            markers.append(pu)
             ax.annotate("", xy=(0.0, y + 0.05), xytext=(pu, y + 0.05),
                         arrowprops=dict(arrowstyle="->", color=color, lw=1, ls="--"))
             ax.plot([pu], [y + 0.05], "|", color=color, ms=8)
@@ -86,7 +145,9 @@ def _plot_curves(ax, idx, results, cases, r_in, title):
     ax.axvline(r_in, color="k", lw=0.8, alpha=0.5)
     ax.set_xlabel("r")
     ax.set_ylabel("posterior / max")
-    ax.set_xlim(0, 0.4)
+    # the paper's 0..0.4 where it holds every curve and marker (test H's posterior at input
+    # r = 0.1 peaks beyond it); whiskers below r = 0, outside the prior, are cut at the axis
+    ax.set_xlim(0, r_axis_max(shown, markers))
     ax.set_ylim(0, 1.12 + 0.12 * max(n, 1))
     ax.set_yticks([0, 0.25, 0.5, 0.75, 1.0])
     ax.set_title(title, fontsize=9)
@@ -98,7 +159,9 @@ def _plot_curves(ax, idx, results, cases, r_in, title):
                 Line2D([], [], color="0.3", ls="--", marker="|", ms=8),
                 Line2D([], [], color="k", lw=0.8, alpha=0.5)]
     labels += ["ours: mean ± σ", "paper: mean ± σ", "paper: 95% upper limit", f"input r = {r_in:g}"]
-    # lower right: empty in every panel (the posteriors fall to zero by r ~ 0.25, the markers sit above 1)
+    # lower right: empty on the paper's axis (the posteriors fall to zero by r ~ 0.25, the markers
+    # sit above 1); on a widened axis the tail of the farthest posterior may pass under the
+    # (translucent) legend, which elsewhere would cover the markers or a peak
     ax.legend(handles, labels, fontsize=7, loc="lower right")
 
 
@@ -191,17 +254,20 @@ def cmb_rms_rj(nu_ghz, nside, r=0.1, tau=0.1):
 
 
 def _finish_rms(fig, ax, nu, e, b, nside, ylim, title, path) -> None:
-    """Add the CMB E and B rms curves, the channels and the common axes of the frequency figures, and save."""
+    """Add the CMB E and B rms curves, the channels and the common axes of the frequency figures, and save.
+
+    ``ylim``: the paper's range, widened to hold every curve drawn (:func:`log_axis_range`)."""
     from fgbias.config import get_case
     from fgbias.instrument import combine
 
     ax.loglog(nu, e, "b-", label=r"CMB E, $\tau$ = 0.1")
     ax.loglog(nu, b, "b--", label="CMB B, r = 0.1")
+    curves = [line.get_ydata() for line in ax.get_lines()]  # the rms curves (not the channel lines below)
     for k, ch in enumerate(combine(get_case("1").simulation.instrument).channels):
         ax.axvline(ch.freq_ghz, color="0.6", lw=0.6, ls=":", label="channels of the simulation" if k == 0 else None)
     ax.set_xlabel("frequency [GHz]")
     ax.set_ylabel(r"rms of Q, U over the unmasked sky [$\mu$K$_{\rm RJ}$]")
-    ax.set_ylim(*ylim)
+    ax.set_ylim(*log_axis_range(curves, ylim))
     ax.set_xlim(nu[0], nu[-1])
     # outside the axes: inside, the legend hides the curves where they cross
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)

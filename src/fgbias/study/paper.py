@@ -28,6 +28,7 @@ Definitions (the paper's, section 4 and Table 2):
 from __future__ import annotations
 
 import hashlib
+import math
 import json
 import time
 from dataclasses import dataclass, field
@@ -64,6 +65,11 @@ class StudyConfig:
     noise: tuple[str, ...] = (DEFAULT_HANDOFF,)
     #: run the tau likelihood (``--no-tau`` leaves it out: r-only ensembles, tau columns empty)
     tau_likelihood: bool = True
+    #: observe every case with these instrument presets or TOML files instead of the case's own
+    #: (``--instrument litebird``: the future-mission study, issue 21); None keeps the cases'
+    #: channels (the paper's Planck).  Only cases on the default Planck channels whose model
+    #: names no channels can be re-observed; the others are refused before anything runs.
+    instrument: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
         from fgbias.separation.handoff import check_handoff_name
@@ -77,7 +83,9 @@ class StudyConfig:
         return {"format": STUDY_FORMAT, "cases": list(self.cases), "r_inputs": list(self.r_inputs), "tau": self.tau,
                 "seed": self.seed, "realizations": self.realizations, "nside": self.nside, "sampler": self.sampler,
                 "samples": self.samples, "separation_options": self.separation_options, "quick": self.quick,
-                "noise": list(self.noise), "tau_likelihood": self.tau_likelihood}
+                "noise": list(self.noise), "tau_likelihood": self.tau_likelihood,
+                # present only when set, so the fingerprint (and cache) of every Planck study is unchanged
+                **({"instrument": list(self.instrument)} if self.instrument else {})}
 
     @property
     def fingerprint(self) -> str:
@@ -93,8 +101,19 @@ def quick_config(**kw) -> StudyConfig:
     return StudyConfig(**base)
 
 
-def resolve_cases(ids) -> list[CaseConfig]:
-    cases = [get_case(i) for i in ids]
+def observed_case(case: CaseConfig, instrument: tuple[str, ...] | None) -> CaseConfig:
+    """``case`` observed with ``instrument`` (presets or TOML files), or unchanged for None."""
+    if not instrument:
+        return case
+    if list(case.simulation.instrument) != ["planck"] or case.model.channels:
+        raise ConfigError(f"case {case.id} has channels of its own ({'+'.join(case.simulation.instrument)}"
+                          f"{', model channels ' + ','.join(case.model.channels) if case.model.channels else ''}); "
+                          f"--instrument applies only to cases on the default channels")
+    return with_overrides(case, instrument=list(instrument))
+
+
+def resolve_cases(ids, instrument: tuple[str, ...] | None = None) -> list[CaseConfig]:
+    cases = [observed_case(get_case(i), instrument) for i in ids]
     for c in cases:
         if c.baseline is not None and c.baseline not in ids:
             raise ConfigError(f"case {c.id} needs its baseline case {c.baseline}, which is not in the study")
@@ -135,7 +154,7 @@ def build_tasks(cfg: StudyConfig) -> tuple[list[Task], list[CellTasks]]:
     """The task graph of a study (deduplicated: shared simulations appear once)."""
     from fgbias.study import stages
 
-    cases = resolve_cases(cfg.cases)
+    cases = resolve_cases(cfg.cases, cfg.instrument)
     tasks: dict[str, Task] = {}
     cells = []
     for k in range(cfg.realizations):
@@ -231,7 +250,7 @@ def aggregate(cfg: StudyConfig, cells: list[CellTasks], results: dict) -> list[d
     The row's r and tau columns are those of the study's first hand-off; ``by_noise`` holds the
     r columns (and the map's chi2/n under ``S(r_in) + N``) of every hand-off.
     """
-    cases = {c.id: c for c in resolve_cases(cfg.cases)}
+    cases = {c.id: c for c in resolve_cases(cfg.cases, cfg.instrument)}
     by = {(cell.case, cell.r, cell.realization): cell for cell in cells}
     rows = []
     for r in cfg.r_inputs:
@@ -259,7 +278,11 @@ def aggregate(cfg: StudyConfig, cells: list[CellTasks], results: dict) -> list[d
                    "tau_sigma": float(np.mean([s["sigma"] for s in tau])) if tau else None,
                    "tau_bias_sigma": float(np.mean(tb)) if tb else None, "tau_bias_sigma_se": _se(tb),
                    "realizations": cfg.realizations, "by_noise": by_noise}
-            row.update(_fmt_paper(case, r))
+            # the paper's numbers are for Planck at r = 0 and 0.1: shown only beside those
+            if not cfg.instrument and r in (0.0, 0.1):
+                row.update(_fmt_paper(case, r))
+            else:
+                row.update({k: None for k in _fmt_paper(case, 0.1)})
             rows.append(row)
     return rows
 
@@ -278,24 +301,34 @@ def _alt_cells(row: dict | None, noise: str) -> str:
     if row is None:
         return "| | "
     c = row["by_noise"][noise]
-    return f"| {c['r_mean']:.3f} ± {c['r_sigma']:.3f} | {_fmt_bias(c['r_bias_sigma'], c['r_bias_sigma_se'])} "
+    dec = max(3, 1 - math.floor(math.log10(c["r_sigma"]))) if c.get("r_sigma") else 3
+    return f"| {c['r_mean']:.{dec}f} ± {c['r_sigma']:.{dec}f} | {_fmt_bias(c['r_bias_sigma'], c['r_bias_sigma_se'])} "
 
 
 def table_markdown(rows: list[dict]) -> str:
     """The table laid out as the paper's Table 2, ours beside the paper's."""
     by = {(r["case"], r["r_input"]): r for r in rows}
     ids = list(dict.fromkeys(r["case"] for r in rows))
+    # the paper's columns are r_in = 0 and 0.1; a study at other inputs (0.001 for LiteBIRD) shows
+    # its largest nonzero input in the second
+    r_hi = max((r["r_input"] for r in rows if r["r_input"] > 0), default=0.1)
+    sig = [r["r_sigma"] for r in rows if r.get("r_sigma")]
+    dec = max(3, 1 - math.floor(math.log10(min(sig)))) if sig and min(sig) > 0 else 3
+
+    def rr(v: float) -> str:
+        return f"{v:.{dec}f}"
+
     alts = [k for k in rows[0].get("by_noise", {}) if k != rows[0].get("noise")] if rows else []
-    alt_head = "".join(f" | r (r=0.1): {a} | bias (σ): {a}" for a in alts)
+    alt_head = "".join(f" | r (r={r_hi:g}): {a} | bias (σ): {a}" for a in alts)
     # with --noise auto the hand-off differs between rows: the most common one is unmarked
     used = [r.get("handoff") for r in rows if r.get("handoff")]
     common = max(set(used), key=used.count) if used else None
     marked = sorted({h for h in used if h != common})
-    out = ["| Test | r (r=0): ours | paper | r (r=0.1): ours | paper | bias (σ): ours | paper" + alt_head +
+    out = [f"| Test | r (r=0): ours | paper | r (r={r_hi:g}): ours | paper | bias (σ): ours | paper" + alt_head +
            " | τ (τ=0.1): ours | paper | bias (σ): ours | paper |",
            "|---|---|---|---|---|---|---" + "|---|---" * len(alts) + "|---|---|---|---|"]
     for cid in ids:
-        r0, r1 = by.get((cid, 0.0)), by.get((cid, 0.1))
+        r0, r1 = by.get((cid, 0.0)), by.get((cid, r_hi))
         ref = r1 or r0
 
         def r0_txt(row, paper=False):
@@ -306,10 +339,10 @@ def table_markdown(rows: list[dict]) -> str:
                     return f"{row['paper_r_mean']:.3f} ± {row['paper_r_sigma']:.3f}"
                 return f"< {row['paper_r_upper95']:.2f}" if row["paper_r_upper95"] is not None else "—"
             if row["r_detached"]:
-                return f"{row['r_mean']:.3f} ± {row['r_sigma']:.3f}"
-            return f"< {row['r_upper95']:.3f}"
+                return f"{rr(row['r_mean'])} ± {rr(row['r_sigma'])}"
+            return f"< {rr(row['r_upper95'])}"
 
-        r1_txt = f"{r1['r_mean']:.3f} ± {r1['r_sigma']:.3f}" if r1 else ""
+        r1_txt = f"{rr(r1['r_mean'])} ± {rr(r1['r_sigma'])}" if r1 else ""
         r1_pap = f"{r1['paper_r_mean']:.3f} ± {r1['paper_r_sigma']:.3f}" if r1 and r1["paper_r_mean"] is not None else "—"
         tau_txt = f"{ref['tau_mean']:.3f} ± {ref['tau_sigma']:.3f}" if ref["tau_mean"] is not None else "—"
         tau_pap = f"{ref['paper_tau_mean']:.3f} ± {ref['paper_tau_sigma']:.3f}" if ref["paper_tau_mean"] is not None else "—"
@@ -411,7 +444,11 @@ def validate_config(cfg: StudyConfig) -> None:
     if not cfg.cases:
         raise ConfigError("no case to run: --cases is empty")
     check_nside(cfg.nside, 4, 64)
-    resolve_cases(cfg.cases)
+    if cfg.instrument:
+        from fgbias.instrument import combine
+
+        combine(list(cfg.instrument))  # an unknown preset or a bad file: one line, before anything runs
+    resolve_cases(cfg.cases, cfg.instrument)
 
 
 def run_paper(out: Path, cfg: StudyConfig, executor: str = "local", workers: int | None = None,
