@@ -10,7 +10,6 @@ values that span 4 decades).
 
 from __future__ import annotations
 
-import healpy as hp
 import numpy as np
 import pytest
 
