@@ -67,12 +67,18 @@ def test_r_resolved_and_low_rank_within_the_bound(litebird):
     assert abs(sf["mean"] - sd["mean"]) <= 0.01 * sd["sigma"]
     assert abs(sf["detection_sigma"] - sd["detection_sigma"]) <= 0.01
     # the summary's numbers against a brute-force integral of the exact dense function
-    x = np.linspace(0.0, sd["mean"] + 12 * sd["sigma"], 200_001)
-    p = np.exp(cd.exact(x) - sd["lnl_max"])
+    _check_against_brute_force(cd, sd, 1e-3)
+
+
+def _check_against_brute_force(curve, s: dict, tol: float) -> None:
+    """Posterior mean and sigma of summary ``s`` against a 200,001-point trapezoid integral of the
+    curve's exact ln L on [0, mean + 12 sigma] (flat prior r >= 0)."""
+    x = np.linspace(0.0, s["mean"] + 12 * s["sigma"], 200_001)
+    p = np.exp(curve.exact(x) - s["lnl_max"])
     p /= trapezoid(p, x)
     mean = trapezoid(x * p, x)
-    assert abs(sd["mean"] - mean) < 1e-3 * sd["sigma"]
-    assert abs(sd["sigma"] / np.sqrt(trapezoid((x - mean) ** 2 * p, x)) - 1) < 1e-3
+    assert abs(s["mean"] - mean) < tol * s["sigma"]
+    assert abs(s["sigma"] / np.sqrt(trapezoid((x - mean) ** 2 * p, x)) - 1) < tol
 
 
 def test_the_old_r_grid_is_refused(litebird):
@@ -140,9 +146,4 @@ def test_resolution_whatever_the_noise_and_r(sigma, r_in, seed):
         assert s["grid"]["refined_points"] > 0
     else:
         assert s["sigma"] > 0.03 and s["grid"]["refined_points"] == 0
-    x = np.linspace(0.0, s["mean"] + 12 * s["sigma"], 200_001)
-    p = np.exp(c.exact(x) - s["lnl_max"])
-    p /= trapezoid(p, x)
-    mean = trapezoid(x * p, x)
-    assert abs(s["mean"] - mean) < 2e-3 * s["sigma"]
-    assert abs(s["sigma"] / np.sqrt(trapezoid((x - mean) ** 2 * p, x)) - 1) < 2e-3
+    _check_against_brute_force(c, s, 2e-3)

@@ -28,9 +28,10 @@ def _litebird_cases() -> list[str]:
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("instrument", ["litebird", "planck"])
 @pytest.mark.parametrize("cid", _litebird_cases())
-def test_every_unit_resolved_with_litebird(cid: str) -> None:
-    case = with_overrides(get_case(cid), instrument=["litebird"])
+def test_every_unit_resolved(cid: str, instrument: str) -> None:
+    case = with_overrides(get_case(cid), instrument=[instrument])
     sky = simulate(case, r=0.001, seed=7)
     res = separate(sky.observation, case.model, n_samples=0)  # raises if any unit is unresolved
     post = res.posterior

@@ -82,9 +82,17 @@ def check_fit(result, source: Path) -> float:
     """
     import numpy as np
 
+    per_datum = float(np.mean(result.chi2)) / max(int(result.n_data_per_unit), 1)
+    _refuse_absurd_fit(per_datum, source)
+    return per_datum
+
+
+def _refuse_absurd_fit(per_datum: float, source: Path) -> None:
+    """FgbiasError (exit 2, a units problem of the input) for a chi^2 per datum above the limit."""
+    import numpy as np
+
     from fgbias.errors import FgbiasError
 
-    per_datum = float(np.mean(result.chi2)) / max(int(result.n_data_per_unit), 1)
     if not np.isfinite(per_datum) or per_datum > CHI2_PER_DATUM_MAX:
         raise FgbiasError(
             f"the separation of {source} does not fit its data: mean chi^2 per datum {per_datum:.3g} (expected "
@@ -92,7 +100,6 @@ def check_fit(result, source: Path) -> float:
             f"are not in the unit their header states (BUNIT/TUNITn, e.g. uK labelled K_CMB), or noise levels "
             f"in noise.json in another unit than uK_CMB; nothing was written"
         )
-    return per_datum
 
 
 def separate_cmd(
@@ -134,8 +141,15 @@ def separate_cmd(
         from fgbias.sky.simulate import read_noiseless_sky
 
         ref = read_noiseless_sky(source, obs.names, obs.nside)
-    result = separate(obs, model, sampler=sampler, n_samples=samples, seed=seed, n_chains=chains,
-                      burn_in=burn_in, progress=progress, reference_sky=ref, sim_draws=sim_draws)
+    from fgbias.errors import NumericalError
+
+    try:
+        result = separate(obs, model, sampler=sampler, n_samples=samples, seed=seed, n_chains=chains,
+                          burn_in=burn_in, progress=progress, reference_sky=ref, sim_draws=sim_draws)
+    except NumericalError as exc:
+        # data in the wrong unit fit nowhere and defeat the grid too: say units, not numerics
+        _refuse_absurd_fit(getattr(exc, "chi2_per_datum", 0.0), source)
+        raise
     check_fit(result, source)
     extra = {"source": str(source), "model_from": origin, "resolved_model": model.model_dump(mode="json"),
              "full_sky": obs.mask is None, "provenance": provenance()}

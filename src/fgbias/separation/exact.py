@@ -374,18 +374,11 @@ def _seed_box(lnp_c: np.ndarray, lo: np.ndarray, hi: np.ndarray, modes: M.Modes,
     flat = np.where(np.isfinite(lnp_c), lnp_c, -np.inf).reshape(u, -1)
     top = np.maximum(flat.max(axis=1), np.where(np.isfinite(modes.lnp), modes.lnp, -np.inf))
     keep = lnp_c > (top - delta).reshape((u,) + (1,) * dim)
-    anyk = keep.reshape(u, -1).any(axis=1)
+    anyk = keep.reshape(u, -1).any(axis=1)[:, None]
     n = lnp_c.shape[1]
-    for j in range(dim):
-        other = tuple(1 + a for a in range(dim) if a != j)
-        kj = keep.any(axis=other) if other else keep
-        first = np.argmax(kj, axis=1)
-        last = n - 1 - np.argmax(kj[:, ::-1], axis=1)
-        h = (hi[:, j] - lo[:, j]) / (n - 1)
-        c_lo = lo[:, j] + np.maximum(first - 1, 0) * h
-        c_hi = lo[:, j] + np.minimum(last + 1, n - 1) * h
-        b_lo[:, j] = np.where(anyk, np.minimum(b_lo[:, j], c_lo), b_lo[:, j])
-        b_hi[:, j] = np.where(anyk, np.maximum(b_hi[:, j], c_hi), b_hi[:, j])
+    c_lo, c_hi, _, _ = G.kept_box(keep, lo, hi)
+    b_lo = np.where(anyk, np.minimum(b_lo, c_lo), b_lo)
+    b_hi = np.where(anyk, np.maximum(b_hi, c_hi), b_hi)
     # a degenerate box (a mode pinned to a bound with zero width) gets one coarse cell
     thin = b_hi - b_lo <= 1e-12 * (sup[:, 1] - sup[:, 0])
     cell = (hi - lo) / max(n - 1, 1)
@@ -418,7 +411,8 @@ def _refine(sm: SeparationModel, data: UnitData, s: GridSettings) -> dict:
         return mom
     ev = evaluate_nodes(sm, data, lo, hi, s.n_coarse)
     lnp_c = np.ascontiguousarray(ev["lnp"])
-    modes = M.find_modes(_lnp_box(sm, data), _starts(sm, lnp_c, lo, hi), sup)
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):  # nodes of no density: -inf, NaN
+        modes = M.find_modes(_lnp_box(sm, data), _starts(sm, lnp_c, lo, hi), sup)
     seed_lo, seed_hi = _seed_box(lnp_c, lo, hi, modes, s.delta, sup)
     out = _locate_and_integrate(sm, data, s, seed_lo, seed_hi, s.max_doublings)
     out["n_nodes"] += u * s.n_coarse**dim + int(np.sum(modes.iterations)) * (3**dim + 1)

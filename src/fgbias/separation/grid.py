@@ -141,6 +141,26 @@ def simpson_log_correction(axes: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
+def kept_box(keep: np.ndarray, lo: np.ndarray, hi: np.ndarray):
+    """Bounding box of the kept nodes ``keep`` (U, n, ..., n) of the grids on ``lo, hi`` (U, D),
+    widened by one cell each side within the grid; also the first and last kept node index per
+    axis (U, D).  A unit with no kept node gets its whole grid."""
+    u, dim = lo.shape
+    n = keep.shape[1]
+    new_lo, new_hi = lo.copy(), hi.copy()
+    firsts = np.zeros((u, dim), dtype=int)
+    lasts = np.zeros((u, dim), dtype=int)
+    for j in range(dim):
+        other = tuple(1 + a for a in range(dim) if a != j)
+        k = keep.any(axis=other) if other else keep
+        firsts[:, j] = np.argmax(k, axis=1)
+        lasts[:, j] = n - 1 - np.argmax(k[:, ::-1], axis=1)
+        h = (hi[:, j] - lo[:, j]) / (n - 1)
+        new_lo[:, j] = lo[:, j] + np.maximum(firsts[:, j] - 1, 0) * h
+        new_hi[:, j] = lo[:, j] + np.minimum(lasts[:, j] + 1, n - 1) * h
+    return new_lo, new_hi, firsts, lasts
+
+
 def threshold_box(lnp: np.ndarray, lo: np.ndarray, hi: np.ndarray, delta: float,
                   support: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Next box: the nodes with ``lnp > max - delta``, widened by one cell, grown where needed.
@@ -166,16 +186,10 @@ def threshold_box(lnp: np.ndarray, lo: np.ndarray, hi: np.ndarray, delta: float,
     flat = lnp.reshape(u, -1)
     top = np.max(flat, axis=1)
     keep = lnp > (top - delta).reshape((u,) + (1,) * dim)
-    new_lo, new_hi = lo.copy(), hi.copy()
+    new_lo, new_hi, firsts, lasts = kept_box(keep, lo, hi)
     grew = np.zeros(u, dtype=bool)
     for j in range(dim):
-        other = tuple(1 + a for a in range(dim) if a != j)
-        k = keep.any(axis=other) if other else keep
-        first = np.argmax(k, axis=1)
-        last = n - 1 - np.argmax(k[:, ::-1], axis=1)
-        h = (hi[:, j] - lo[:, j]) / (n - 1)
-        new_lo[:, j] = lo[:, j] + np.maximum(first - 1, 0) * h
-        new_hi[:, j] = lo[:, j] + np.minimum(last + 1, n - 1) * h
+        first, last = firsts[:, j], lasts[:, j]
         span = hi[:, j] - lo[:, j]
         # tolerance: boxes are built from the support by exact node arithmetic, up to rounding
         tol = 1e-9 * (support[j, 1] - support[j, 0])

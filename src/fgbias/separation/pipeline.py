@@ -246,10 +246,13 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
     post = None
     if sampler == "exact" or sm.n_dim <= MAX_EXACT_DIM:
         t0 = time.perf_counter()
-        try:
-            post = E.run_exact(sm, data, grid)
-        except E.UnresolvedUnits as exc:
-            raise NumericalError(unresolved_message(geom, exc.failed)) from None
+        post = E.run_exact(sm, data, grid, strict=False)
+        if post.failed:
+            err = NumericalError(unresolved_message(geom, post.failed))
+            # the fit's chi^2 per datum, for the caller to tell a units problem (data 1e6 x too
+            # large fit nowhere, and their posteriors are not resolvable either) from a grid failure
+            err.chi2_per_datum = float(np.mean(post.chi2_mean)) / max(len(sm.channel_names) * geom.n_elem, 1)
+            raise err
         timings["exact_moments_s"] = time.perf_counter() - t0
         s = post.settings
         grid_info.update(n_coarse=s.n_coarse, n_fine=s.n_fine, delta_lnp=s.delta, shrink=s.shrink,
