@@ -394,7 +394,7 @@ def _refine(sm: SeparationModel, data: UnitData, s: GridSettings) -> dict:
     seeds the first refined box; boxes are refined while they shrink or grow; the resolution
     check doubles the nodes where it fails.  A unit whose grid then misses the optimizer's mode,
     whose box never settled, or whose check still fails is done again from the Laplace box alone
-    with more doublings (:func:`_retry`); the units that still fail are listed in ``failed``.
+    with two more doublings (one for D = 3); the units that still fail are listed in ``failed``.
     """
     u = data.n_units
     dim = sm.n_dim
@@ -421,17 +421,13 @@ def _refine(sm: SeparationModel, data: UnitData, s: GridSettings) -> dict:
     if bad:
         idx = np.array(sorted(bad), dtype=int)
         retried[idx] = True
-        b_lo, b_hi = _seed_box(lnp_c[idx], lo[idx], hi[idx], _take_modes(modes, idx), s.delta, sup, with_coarse=False)
+        b_lo, b_hi = _seed_box(lnp_c[idx], lo[idx], hi[idx], modes.take(idx), s.delta, sup, with_coarse=False)
         again = _locate_and_integrate(sm, data.take(idx), s, b_lo, b_hi, s.max_doublings + (2 if dim < 3 else 1))
         _merge(out, again, idx)
     out["mode_gap"] = modes.lnp - out["grid_max"]
     out["retried"] = retried
     out["failed"] = _failures(out, modes, s)
     return out
-
-
-def _take_modes(modes: M.Modes, idx: np.ndarray) -> M.Modes:
-    return M.Modes(modes.x[idx], modes.lnp[idx], modes.sd[idx], modes.converged[idx], modes.iterations[idx])
 
 
 def _failures(out: dict, modes: M.Modes, s: GridSettings) -> dict[int, str]:

@@ -75,6 +75,10 @@ class Modes:
     converged: np.ndarray
     iterations: np.ndarray
 
+    def take(self, idx) -> "Modes":
+        """The modes of units ``idx``."""
+        return Modes(self.x[idx], self.lnp[idx], self.sd[idx], self.converged[idx], self.iterations[idx])
+
 
 def _derivatives(g: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Centre value, gradient (A, D) and Hessian (A, D, D) from ln p on a 3^D stencil (A, 3, ..., 3)."""
