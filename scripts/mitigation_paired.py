@@ -4,7 +4,7 @@ The paper ran one sky per test, so its mitigation statements ("reduced from more
 1 sigma", section 5.1) compare two values from *the same* simulation.  Our ensembles hold the
 same pairing: case X and its mitigated twin X2 share every map (CMB, noise, foregrounds) of a
 realization and differ only in the model.  This script reads the per-realization r posteriors of
-a study (``cases/<case>/r<r>_real<k>/likelihood_r/_result.json``, written by ``fgbias paper``) and
+a study (``cases/<case>/r<r>_real<k>/likelihood_r/r_summary.json``, written by ``fgbias paper``) and
 prints, for each pair ``X:Y``:
 
 * the per-realization biases b = (r_case - r_baseline) / sigma_case of X and Y (the study's own
@@ -36,11 +36,11 @@ def biases(study: Path, case: str, baseline: str, r: float) -> np.ndarray:
     out = []
     k = 0
     while True:
-        p = study / "cases" / case / f"r{r:g}_real{k}" / "likelihood_r" / "_result.json"
-        q = study / "cases" / baseline / f"r{r:g}_real{k}" / "likelihood_r" / "_result.json"
+        p = study / "cases" / case / f"r{r:g}_real{k}" / "likelihood_r" / "r_summary.json"
+        q = study / "cases" / baseline / f"r{r:g}_real{k}" / "likelihood_r" / "r_summary.json"
         if not (p.exists() and q.exists()):
             break
-        s, b = json.loads(p.read_text())["summary"], json.loads(q.read_text())["summary"]
+        s, b = json.loads(p.read_text()), json.loads(q.read_text())
         out.append((s["mean"] - b["mean"]) / s["sigma"])
         k += 1
     if not out:

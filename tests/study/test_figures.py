@@ -28,7 +28,7 @@ def _tail_end(p: np.ndarray, tail: float = figures.TAIL_FRACTION) -> float:
 
 
 def _write_grid(path, p: np.ndarray) -> None:
-    """A ``likelihood/r_grid.csv`` as ``fgbias likelihood`` writes it (comment line, header, rows)."""
+    """A ``likelihood/<r label>/r_grid.csv`` as the study's r likelihood writes it (comment line, header, rows)."""
     path.mkdir(parents=True)
     lines = ["# synthetic r posterior", "r,lnL,posterior,chi2_per_n"]
     with np.errstate(divide="ignore"):
@@ -44,9 +44,9 @@ def synthetic(tmp_path):
     cells, results = [], {}
     for cid, (mean, sigma) in posts.items():
         key = f"like-{cid}"
-        _write_grid(tmp_path / key / "likelihood", _gauss(mean, sigma))
-        results[key] = SimpleNamespace(path=tmp_path / key, summary={"mean": mean, "sigma": sigma})
-        cells.append(SimpleNamespace(case=cid, r=0.1, realization=0, like_r=SimpleNamespace(key=key)))
+        _write_grid(tmp_path / key / "likelihood" / "r0.1", _gauss(mean, sigma))
+        results[key] = SimpleNamespace(path=tmp_path / key, summary={"maps": {"r0.1": {"mean": mean, "sigma": sigma}}})
+        cells.append(SimpleNamespace(case=cid, r=0.1, realization=0, like_r=SimpleNamespace(key=key), r_label="r0.1"))
     return cells, results, {cid: _gauss(*ms) for cid, ms in posts.items()}
 
 

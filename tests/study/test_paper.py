@@ -140,7 +140,7 @@ def test_corrupted_cache_entry_is_recomputed(tmp_path):
     out = tmp_path / "c"
     run_paper(out, StudyConfig(**SMALL), executor="serial", progress=False)
     before = _digest_results(out)
-    csvs = sorted((out / "cache").glob("*/likelihood/r_grid.csv"))
+    csvs = sorted((out / "cache").glob("*/likelihood/*/r_grid.csv"))
     victim = csvs[0]
     victim.write_text(victim.read_text()[:100])  # truncated: a partial write
     partial = sorted((out / "cache").glob("*/separation/cmb_cov.h5"))[0].parent.parent / "_result.json"
@@ -189,7 +189,7 @@ def test_realizations_average_and_standard_error(tmp_path):
 
     _, cells = build_tasks(StudyConfig(**SMALL, realizations=3))
     cache = ResultCache(out / "cache")
-    summ = {(c.case, c.r, c.realization): cache.load(c.like_r.key).summary for c in cells}
+    summ = {(c.case, c.r, c.realization): cache.load(c.like_r.key).summary["maps"][c.r_label] for c in cells}
     per = [(summ[("C", 0.1, k)]["mean"] - summ[("1", 0.1, k)]["mean"]) / summ[("C", 0.1, k)]["sigma"] for k in range(3)]
     assert row["r_bias_sigma"] == pytest.approx(sum(per) / 3, rel=1e-12)
     assert rows[("1", 0.1)]["r_bias_sigma"] is None

@@ -68,6 +68,7 @@ def test_subset_run_draws_no_empty_figure(subset_run):
 def test_r_panels_carry_ours_and_the_papers_values(subset_run, monkeypatch):
     out, res = subset_run
     from fgbias.study.paper import build_tasks
+    from fgbias.study.stages import r_summary
     from fgbias.study.cache import ResultCache
     from fgbias.study.executors import run_tasks
 
@@ -80,8 +81,8 @@ def test_r_panels_carry_ours_and_the_papers_values(subset_run, monkeypatch):
     for cid in ("1", "A"):
         paper = get_case(cid).paper
         assert (round(paper.r01_mean, 6),) in xs, (cid, xs)  # the paper's mean, as a marker
-        ours = next(c for c in cells if c.case == cid and c.r == 0.1).like_r.key
-        assert (round(results[ours].summary["mean"], 6),) in xs  # and ours
+        cell = next(c for c in cells if c.case == cid and c.r == 0.1)
+        assert (round(r_summary(results, cell)["mean"], 6),) in xs  # and ours
     labels = ax.get_legend_handles_labels()[1] + [t.get_text() for t in ax.get_legend().get_texts()]
     assert any("paper" in t for t in labels) and any("ours" in t for t in labels)
     plt.close(fig)

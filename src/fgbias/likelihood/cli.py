@@ -40,7 +40,7 @@ import typer
 
 from fgbias.errors import ConfigError, MapError
 
-__all__ = ["likelihood_cmd", "read_grid", "run_likelihood", "PARAMS"]
+__all__ = ["likelihood_cmd", "read_grid", "run_likelihood", "run_r_likelihoods", "PARAMS"]
 
 PARAMS = ("r", "tau", "r,tau")
 
@@ -223,12 +223,7 @@ def run_likelihood(
 
     if param == "r":
         curve = lik.r_curve(r_grid, tau=tau, points=points)
-        summary = curve.summary()
-        post = curve.posterior()
-        cols, header = [curve.values, curve.lnl, post, curve.quad / curve.n], ["r", "lnL", "posterior", "chi2_per_n"]
-        comment = (f"r likelihood at fixed tau = {tau:g}, A_lens = {a_lens:g}; r dimensionless; lnL natural log (constant -n/2 ln 2pi "
-                   f"included, maps in uK_CMB); posterior density per unit r, flat prior r >= 0 (0 below); "
-                   f"chi2_per_n = m^T (S + N)^-1 m / n")
+        summary, cols, header, comment = _r_outputs(curve, tau, a_lens)
     elif param == "tau":
         curve = lik.tau_curve(None, r=r)
         summary = curve.summary()
@@ -243,6 +238,33 @@ def run_likelihood(
         rr, tt = np.meshgrid(surf.r, surf.tau)
         cols, header = [rr.ravel(), tt.ravel(), surf.lnl.ravel(), post.ravel()], ["r", "tau", "lnL", "posterior"]
         comment = f"2-D (r, tau) likelihood, A_lens = {a_lens:g}; lnL natural log; posterior density per unit r per unit tau (flat prior, r >= 0)"
+    _complete_summary(summary, a_lens, a_lens_from, noise, requested, fallback, inputs)
+
+    with atomic_directory(Path(out), overwrite=overwrite, inputs=(Path(sepdir), mask)) as tmp:
+        _write_csv(tmp / f"{tag}_grid.csv", header, cols, comment)
+        write_json(tmp / f"{tag}_summary.json", summary)
+        if param == "r,tau":
+            plot_surface(surf, tmp / f"{tag}_likelihood.png")
+        else:
+            plot_curve(curve, tmp / f"{tag}_likelihood.png")
+    return summary
+
+
+def _r_outputs(curve, tau: float, a_lens: float) -> tuple[dict, list, list[str], str]:
+    """Summary, CSV columns, header and comment line of an r curve."""
+    summary = curve.summary()
+    post = curve.posterior()
+    cols, header = [curve.values, curve.lnl, post, curve.quad / curve.n], ["r", "lnL", "posterior", "chi2_per_n"]
+    comment = (f"r likelihood at fixed tau = {tau:g}, A_lens = {a_lens:g}; r dimensionless; lnL natural log (constant -n/2 ln 2pi "
+               f"included, maps in uK_CMB); posterior density per unit r, flat prior r >= 0 (0 below); "
+               f"chi2_per_n = m^T (S + N)^-1 m / n")
+    return summary, cols, header, comment
+
+
+def _complete_summary(summary: dict, a_lens: float, a_lens_from: str, noise: str, requested: str,
+                      fallback: str | None, inputs: dict) -> None:
+    from fgbias.io import provenance
+
     summary["a_lens"] = float(a_lens)
     summary["a_lens_from"] = a_lens_from
     summary["noise"] = noise
@@ -253,14 +275,76 @@ def run_likelihood(
     summary["units"] = {"r": "dimensionless", "tau": "dimensionless", "maps": "uK_CMB", "covariance": "uK_CMB^2"}
     summary["provenance"] = provenance(stage="likelihood")
 
-    with atomic_directory(Path(out), overwrite=overwrite, inputs=(Path(sepdir), mask)) as tmp:
-        _write_csv(tmp / f"{tag}_grid.csv", header, cols, comment)
-        write_json(tmp / f"{tag}_summary.json", summary)
-        if param == "r,tau":
-            plot_surface(surf, tmp / f"{tag}_likelihood.png")
-        else:
-            plot_curve(curve, tmp / f"{tag}_likelihood.png")
-    return summary
+
+def run_r_likelihoods(sepdirs: dict[str, Path], out: Path, tau: float = 0.1, noise: str | None = None,
+                      points: int = 1001) -> dict[str, dict]:
+    """The r likelihood of several separations that share one covariance, factorized once.
+
+    ``sepdirs`` maps a label to a separation folder; all of them must hold the same covariance
+    file for the hand-off and the same mask, byte for byte (the maps of one separation at every
+    input r, :mod:`fgbias.separation.shift`), else FgbiasError.  Each map's curve is the one
+    :func:`run_likelihood` returns for it (:meth:`PixelLikelihood.r_curves_each`), written as
+    ``out/<label>/r_grid.csv``, ``r_summary.json`` and ``r_likelihood.png`` into the existing
+    folder ``out`` (the study task's working folder: its cache entry is made atomic there).
+    Returns the summaries by label.
+    """
+    import hashlib
+
+    from fgbias.errors import FgbiasError
+    from fgbias.io import write_json
+    from fgbias.likelihood.pixlike import PixelLikelihood
+    from fgbias.likelihood.plot import plot_curve
+    from fgbias.products import covariance_filename
+    from fgbias.separation.handoff import DEFAULT_HANDOFF, check_handoff_name
+
+    if not sepdirs:
+        raise FgbiasError("run_r_likelihoods needs at least one separation folder")
+    requested = DEFAULT_HANDOFF if noise is None else check_handoff_name(noise)
+    labels = list(sepdirs)
+    first = Path(sepdirs[labels[0]])
+    chosen, fallback = _choose_noise(first, noise, DEFAULT_HANDOFF)
+
+    def digest(path: Path) -> str:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+    shared = {name: digest(first / name) for name in (covariance_filename(chosen), "mask.fits")}
+    for label in labels[1:]:
+        d = Path(sepdirs[label])
+        if _choose_noise(d, noise, DEFAULT_HANDOFF)[0] != chosen:
+            raise FgbiasError(f"{d} resolves the hand-off to another covariance than {first}")
+        for name, h in shared.items():
+            if not (d / name).is_file() or digest(d / name) != h:
+                raise FgbiasError(f"{d / name} differs from {first / name}: the r likelihoods of "
+                                  f"{', '.join(labels)} cannot share one factorization")
+    a_lens, a_lens_from = simulation_a_lens(first)
+    for label in labels[1:]:
+        if simulation_a_lens(Path(sepdirs[label]))[0] != a_lens:
+            raise FgbiasError(f"the separations {', '.join(labels)} were simulated with different A_lens")
+    maps, inputs = [], {}
+    for label in labels:
+        cmb, cov, mk, mpath = _read_inputs(Path(sepdirs[label]), None, chosen)
+        maps.append(cmb)
+        inputs[label] = {"sepdir": str(Path(sepdirs[label]).resolve()), "mask": str(Path(mpath).resolve()),
+                         "noise": chosen, "covariance_kind": cov.kind}
+    # the first folder's covariance and mask: byte for byte those of every other (checked above)
+    _, cov, mk, _ = _read_inputs(first, None, chosen)
+    lik = PixelLikelihood(maps[0], cov, mk, a_lens=a_lens)
+    curves = lik.r_curves_each(np.stack(maps), tau=tau, points=points)
+    out = Path(out)
+    summaries = {}
+    for label, curve in zip(labels, curves):
+        summary, cols, header, comment = _r_outputs(curve, tau, a_lens)
+        extra = {"n_pixels": int(lik.pixels.size), "n": int(lik.n), "nside": int(lik.nside),
+                 "regularization_uK2": 0.0, "exact_dense": False, "a_lens": float(a_lens),
+                 "shared_with": [lab for lab in labels if lab != label]}
+        _complete_summary(summary, a_lens, a_lens_from, chosen, requested, fallback, {**inputs[label], **extra})
+        d = out / label
+        d.mkdir(parents=True, exist_ok=False)
+        _write_csv(d / "r_grid.csv", header, cols, comment)
+        write_json(d / "r_summary.json", summary)
+        plot_curve(curve, d / "r_likelihood.png")
+        summaries[label] = summary
+    return summaries
 
 
 def likelihood_cmd(

@@ -119,13 +119,15 @@ def cell_statistics(r_in: float, summaries: list[dict], diagnostics: list[dict])
 
 def ensemble_statistics(cfg, cells, results) -> list[dict]:
     """One record per (case, input r, hand-off) of a study (see the module docstring)."""
+    from fgbias.study.stages import r_summary
+
     by = {(c.case, c.r, c.realization): c for c in cells}
     out = []
     for r in cfg.r_inputs:
         for cid in cfg.cases:
             mine = [by[(cid, r, k)] for k in range(cfg.realizations)]
             for noise in cfg.noise:
-                summ = [results[c.like_r_by[noise].key].summary for c in mine]
+                summ = [r_summary(results, c, noise) for c in mine]
                 diag = [results[c.diagnose_by[noise].key].summary for c in mine]
                 out.append({"case": cid, "noise": noise, "handoff": mine[0].like_r_by[noise].params["noise"],
                             **cell_statistics(float(r), summ, diag)})

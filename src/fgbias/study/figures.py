@@ -26,7 +26,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from fgbias.study.stages import read_curve  # noqa: E402
+from fgbias.study.stages import r_curve_dir, r_summary, read_curve  # noqa: E402
 
 GROUPS = {
     "r_wrong_model.png": ("Incorrect model (paper Fig. 1)", ["1", "A", "B", "C"]),
@@ -121,7 +121,7 @@ def _plot_curves(ax, idx, results, cases, r_in, title):
         cell = idx.get((cid, r_in, 0))
         if cell is None:
             continue
-        curve = read_curve(Path(results[cell.like_r.key].path) / "likelihood" / "r_grid.csv")
+        curve = read_curve(r_curve_dir(results, cell) / "r_grid.csv")
         keep = curve["r"] >= 0
         x, p = curve["r"][keep], curve["posterior"][keep]
         style = "-" if cid in BASELINES else "--"
@@ -129,7 +129,7 @@ def _plot_curves(ax, idx, results, cases, r_in, title):
         shown.append((x, p))
         color = line.get_color()
         y = 1.10 + 0.12 * n
-        ours = results[cell.like_r.key].summary
+        ours = r_summary(results, cell)
         ax.errorbar([ours["mean"]], [y], xerr=[[ours["sigma"]]], fmt="o", color=color, ms=4, capsize=2, lw=1)
         markers += [ours["mean"], ours["mean"] + ours["sigma"]]
         pm, ps, pu = _paper_r(cid, r_in)

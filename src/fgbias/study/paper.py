@@ -39,6 +39,7 @@ import numpy as np
 from fgbias.config import CASE_ORDER, CaseConfig, get_case, with_overrides
 from fgbias.errors import ConfigError
 from fgbias.separation.handoff import DEFAULT_HANDOFF, get_handoff
+from fgbias.study.stages import r_curve_dir, r_summary
 from fgbias.study.tasks import Task, canonical_json
 
 R_INPUTS = (0.0, 0.1)
@@ -70,6 +71,11 @@ class StudyConfig:
     #: channels (the paper's Planck).  Only cases on the default Planck channels whose model
     #: names no channels can be re-observed; the others are refused before anything runs.
     instrument: tuple[str, ...] | None = None
+    #: one separation per (case, realization) translated to every input r, and one r likelihood
+    #: factorization per (case, realization, hand-off) for all of their maps (issue 23;
+    #: fgbias.separation.shift); False computes every (case, r) cell from scratch, the route the
+    #: shared one is tested against.  Only the exact sampler shares (shift.shift_exact)
+    share_exact_work: bool = True
 
     def __post_init__(self) -> None:
         from fgbias.separation.handoff import check_handoff_name
@@ -85,7 +91,10 @@ class StudyConfig:
                 "samples": self.samples, "separation_options": self.separation_options, "quick": self.quick,
                 "noise": list(self.noise), "tau_likelihood": self.tau_likelihood,
                 # present only when set, so the fingerprint (and cache) of every Planck study is unchanged
-                **({"instrument": list(self.instrument)} if self.instrument else {})}
+                **({"instrument": list(self.instrument)} if self.instrument else {}),
+                # the shared and the per-cell routes give the same numbers (to 1e-8 in ln L): the
+                # default leaves the fingerprint as it was, the per-cell route is marked
+                **({} if self.share_exact_work else {"share_exact_work": False})}
 
     @property
     def fingerprint(self) -> str:
@@ -137,6 +146,8 @@ class CellTasks:
     like_tau: Task | None
     like_r_by: dict = field(default_factory=dict)
     diagnose_by: dict = field(default_factory=dict)
+    #: this cell's curve in its r likelihood task (stages.r_label): ``likelihood/<label>/``
+    r_label: str = ""
 
 
 def cell_handoffs(cfg: StudyConfig, case: CaseConfig) -> dict[str, str]:
@@ -151,47 +162,82 @@ def cell_handoffs(cfg: StudyConfig, case: CaseConfig) -> dict[str, str]:
 
 
 def build_tasks(cfg: StudyConfig) -> tuple[list[Task], list[CellTasks]]:
-    """The task graph of a study (deduplicated: shared simulations appear once)."""
+    """The task graph of a study (deduplicated: shared simulations appear once).
+
+    Per realization k and case c: a simulation per input r (keyed by the sky only, shared by
+    the cases on one sky); with the exact sampler (:func:`fgbias.separation.shift.shift_exact`)
+    one separation, of the sky at the smallest input r, translated to each other r by a
+    ``derive`` task, and per hand-off one r likelihood task for the maps of every r (one
+    factorization: :func:`fgbias.likelihood.cli.run_r_likelihoods`); otherwise (Gibbs, or
+    ``share_exact_work=False``) a separation and an r likelihood per (c, r).  The tau
+    likelihood is per (c, r) in both routes: it is taken at fixed r = r_in, so each input r has
+    its own ``S(tau, r_in) + N``.
+    """
+    from fgbias.separation.shift import shift_exact
     from fgbias.study import stages
 
     cases = resolve_cases(cfg.cases, cfg.instrument)
+    share = cfg.share_exact_work and shift_exact(cfg.sampler)[0]
+    r_from = min(cfg.r_inputs)
     tasks: dict[str, Task] = {}
-    cells = []
+    cells: dict[tuple, CellTasks] = {}
+
+    def add(*ts: Task | None) -> None:
+        for t in ts:
+            if t is not None:
+                tasks.setdefault(t.key, t)
+
     for k in range(cfg.realizations):
-        for r in cfg.r_inputs:
-            for case in cases:
-                case_n = with_overrides(case, nside=cfg.nside)
-                # the concrete hand-off behind each requested one (``auto``: by the cell's geometry)
-                handoff = cell_handoffs(cfg, case_n)
-                reference = any(get_handoff(h).needs_reference_sky for h in handoff.values())
-                sim = Task(
+        for case in cases:
+            case_n = with_overrides(case, nside=cfg.nside)
+            # the concrete hand-off behind each requested one (``auto``: by the cell's geometry)
+            handoff = cell_handoffs(cfg, case_n)
+            reference = any(get_handoff(h).needs_reference_sky for h in handoff.values())
+            sims, seps = {}, {}
+            for r in cfg.r_inputs:
+                sims[r] = Task(
                     name=f"simulate/r={r:g}/real={k}/sky={case.id}",
                     func="fgbias.study.stages:simulate_task",
                     params={"simulation": case_n.simulation.model_dump(mode="json"), "r": r, "seed": cfg.seed,
                             "realization": k},
                     code_deps=stages.SIM_CODE,
                 )
-                sep = Task(
-                    name=f"separate/case={case.id}/r={r:g}/real={k}",
-                    func="fgbias.study.stages:separate_task",
-                    params={"model": case_n.model.model_dump(mode="json"), "sampler": cfg.sampler,
-                            "samples": cfg.samples, "seed": cfg.seed + 1000 * k, "options": cfg.separation_options,
-                            # hand-offs simulated about the known sky get the simulator's sky; the
-                            # key is absent otherwise, so the cache of every other study is unchanged
-                            **({"reference_sky": True} if reference else {})},
-                    deps=(sim.key,), code_deps=stages.SEP_CODE,
-                )
+            sep_params = {"model": case_n.model.model_dump(mode="json"), "sampler": cfg.sampler,
+                          "samples": cfg.samples, "seed": cfg.seed + 1000 * k, "options": cfg.separation_options,
+                          # hand-offs simulated about the known sky get the simulator's sky; the
+                          # key is absent otherwise, so the cache of every other study is unchanged
+                          **({"reference_sky": True} if reference else {})}
+            for r in cfg.r_inputs:
+                if share and r != r_from:
+                    continue
+                seps[r] = Task(name=f"separate/case={case.id}/r={r:g}/real={k}", func="fgbias.study.stages:separate_task",
+                               params=sep_params, deps=(sims[r].key,), code_deps=stages.SEP_CODE)
+            if share:
+                for r in cfg.r_inputs:
+                    if r != r_from:
+                        seps[r] = Task(name=f"derive/case={case.id}/r={r:g}/real={k}",
+                                       func="fgbias.study.stages:derive_separation_task",
+                                       params={"r_from": r_from, "r": r},
+                                       deps=(seps[r_from].key, sims[r_from].key, sims[r].key),
+                                       code_deps=stages.DERIVE_CODE)
+            # the r likelihood: one task per hand-off for all input r (shared), else one per cell
+            groups = [tuple(cfg.r_inputs)] if share else [(r,) for r in cfg.r_inputs]
+            like_r: dict[tuple, dict[str, Task]] = {}
+            for group in groups:
+                label = ",".join(f"{r:g}" for r in group)
+                like_r[group] = {noise: Task(
+                    name=f"likelihood_r/case={case.id}/r={label}/real={k}/noise={handoff[noise]}",
+                    func="fgbias.study.stages:likelihood_r_task",
+                    params={"tau": cfg.tau, "noise": handoff[noise], "labels": [stages.r_label(r) for r in group]},
+                    deps=tuple(seps[r].key for r in group), code_deps=stages.LIKE_CODE) for noise in cfg.noise}
+            for r in cfg.r_inputs:
+                group = next(g for g in groups if r in g)
                 lt = (Task(name=f"likelihood_tau/case={case.id}/r={r:g}/real={k}",
                            func="fgbias.study.stages:likelihood_task",
-                           params={"param": "tau", "r": r, "noise": handoff[cfg.noise[0]]}, deps=(sep.key,),
+                           params={"param": "tau", "r": r, "noise": handoff[cfg.noise[0]]}, deps=(seps[r].key,),
                            code_deps=stages.LIKE_CODE) if cfg.tau_likelihood else None)
-                like_r, diag = {}, {}
+                diag = {}
                 for noise in cfg.noise:
-                    like_r[noise] = Task(
-                        name=f"likelihood_r/case={case.id}/r={r:g}/real={k}/noise={handoff[noise]}",
-                        func="fgbias.study.stages:likelihood_task",
-                        params={"param": "r", "tau": cfg.tau, "noise": handoff[noise]},
-                        deps=(sep.key,), code_deps=stages.LIKE_CODE)
                     # the tau likelihood of this hand-off at the input r has factorized S(r, tau) + N
                     # already: the diagnostic takes its exact chi2 (diagnostics.exact_chi2_from_tau_curve)
                     reuse = (lt.key,) if lt is not None and noise == cfg.noise[0] else ()
@@ -199,12 +245,13 @@ def build_tasks(cfg: StudyConfig) -> tuple[list[Task], list[CellTasks]]:
                         name=f"diagnose/case={case.id}/r={r:g}/real={k}/noise={handoff[noise]}",
                         func="fgbias.study.stages:diagnose_task",
                         params={"noise": handoff[noise], "r": r, "tau": cfg.tau},
-                        deps=(sim.key, sep.key, *reuse), code_deps=stages.DIAG_CODE)
-                for t in (sim, sep, *like_r.values(), lt, *diag.values()):
-                    if t is not None:
-                        tasks.setdefault(t.key, t)
-                cells.append(CellTasks(case.id, r, k, sim, sep, like_r[cfg.noise[0]], lt, like_r, diag))
-    return list(tasks.values()), cells
+                        deps=(sims[r].key, seps[r].key, *reuse), code_deps=stages.DIAG_CODE)
+                add(sims[r], seps[r], *like_r[group].values(), lt, *diag.values())
+                cells[(k, r, case.id)] = CellTasks(case.id, r, k, sims[r], seps[r], like_r[group][cfg.noise[0]], lt,
+                                                   like_r[group], diag, stages.r_label(r))
+    # cells in the order (realization, input r, case), as the table reads them
+    order = [cells[(k, r, c.id)] for k in range(cfg.realizations) for r in cfg.r_inputs for c in cases]
+    return list(tasks.values()), order
 
 
 # --------------------------------------------------------------------------- aggregation
@@ -262,8 +309,8 @@ def aggregate(cfg: StudyConfig, cells: list[CellTasks], results: dict) -> list[d
             by_noise = {}
             handoff = cell_handoffs(cfg, case)
             for noise in cfg.noise:
-                per = [results[c.like_r_by[noise].key].summary for c in mine]
-                ref = [results[c.like_r_by[noise].key].summary for c in theirs] if theirs is not None else None
+                per = [r_summary(results, c, noise) for c in mine]
+                ref = [r_summary(results, c, noise) for c in theirs] if theirs is not None else None
                 by_noise[noise] = _r_columns(per, ref)
                 by_noise[noise]["chi2_per_n"] = float(np.mean([results[c.diagnose_by[noise].key].summary["chi2_per_n"]
                                                                for c in mine]))
@@ -418,7 +465,10 @@ def link_case_folders(out: Path, cells: list[CellTasks], results: dict) -> None:
             if task is None:
                 continue
             link = d / name
-            target = os.path.relpath(results[task.key].path, d)
+            # the r likelihood's entry holds every input r's curve: the link is to this cell's
+            # folder in it (r_grid.csv directly inside)
+            path = r_curve_dir(results, cell) if name == "likelihood_r" else results[task.key].path
+            target = os.path.relpath(path, d)
             if link.is_symlink() or link.exists():
                 if link.is_symlink() and os.readlink(link) == target:
                     continue

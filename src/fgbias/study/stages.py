@@ -20,6 +20,7 @@ SIM_CODE = ("fgbias.sky", "fgbias.sed", "fgbias.units", "fgbias.instrument", "fg
 SEP_CODE = ("fgbias.separation", "fgbias.sed", "fgbias.units", "fgbias.config", "fgbias.products", "fgbias.observation")
 LIKE_CODE = ("fgbias.likelihood", "fgbias.spectra", "fgbias.products", "fgbias.separation.handoff")
 DIAG_CODE = LIKE_CODE + ("fgbias.study.diagnostics",)
+DERIVE_CODE = ("fgbias.separation", "fgbias.io", "fgbias.products", "fgbias.units")
 
 
 def _only(inputs: dict[str, Path]) -> Path:
@@ -55,6 +56,80 @@ def separate_task(params: dict, inputs: dict[str, Path], workdir: Path) -> dict:
     write_separation(result, Path(workdir) / "separation")
     summary = json.loads((Path(workdir) / "separation" / "separation.json").read_text())
     return {"timings": summary.get("timings", {}), "sampler": params["sampler"]}
+
+
+def derive_separation_task(params: dict, inputs: dict[str, Path], workdir: Path) -> dict:
+    """The separation of the sky at input r ``r`` made from the one at ``r_from`` by translation.
+
+    Inputs, in order: the separation task of the sky at ``r_from``, its simulation, and the
+    simulation at ``r``; writes ``separation/`` as :func:`separate_task` does
+    (:func:`fgbias.separation.shift.write_shifted`: exact for the exact sampler).
+    """
+    from fgbias.io import read_map
+    from fgbias.separation.shift import write_shifted
+    from fgbias.units import MAP_UNIT
+
+    from fgbias.errors import FgbiasError
+    from fgbias.observation import read_observation
+
+    sep, sim_from, sim_to = (Path(p) for p in inputs.values())
+    cmb_from = read_map(sim_from / "sim" / "truth" / "cmb.fits", to_unit=MAP_UNIT).maps
+    cmb_to = read_map(sim_to / "sim" / "truth" / "cmb.fits", to_unit=MAP_UNIT).maps
+    # the translation is exact only for skies that differ by their CMB alone: same noise, same
+    # foregrounds, same channels (the simulator's streams do not depend on r); checked, since a
+    # simulator whose draws came to depend on r would otherwise give wrong maps without a word
+    obs_from, obs_to = read_observation(sim_from / "sim"), read_observation(sim_to / "sim")
+    rest = (obs_to.maps - cmb_to[None]) - (obs_from.maps - cmb_from[None])
+    scale = float(np.sqrt(np.mean(obs_from.maps ** 2)))
+    if (obs_to.names != obs_from.names or not np.array_equal(obs_to.sigma, obs_from.sigma)
+            or float(np.max(np.abs(rest))) > 1e-9 * scale):
+        raise FgbiasError(f"cannot derive the separation at r={params['r']:g} from r={params['r_from']:g}: the two "
+                          f"skies differ by more than their CMB (max {float(np.max(np.abs(rest))):.3g} uK_CMB); "
+                          f"run the study with share_exact_work=False")
+    out = Path(workdir) / "separation"
+    out.mkdir()
+    derived = write_shifted(sep / "separation", out, cmb_to - cmb_from,
+                            {"r_from": params["r_from"], "r": params["r"]})
+    return {"derived": derived}
+
+
+def r_label(r: float) -> str:
+    """The folder of input r's curve in a shared r likelihood: ``r0``, ``r0.1``, ``r0.001``."""
+    return f"r{r:g}"
+
+
+def likelihood_r_task(params: dict, inputs: dict[str, Path], workdir: Path) -> dict:
+    """The r likelihood at fixed ``tau`` of the maps of one separation at every input r.
+
+    Params ``tau``, ``noise`` and ``labels`` (one per input, :func:`r_label`, in the order of
+    ``inputs``: separation folders that share one covariance).  Writes
+    ``likelihood/<label>/r_grid.csv``, ``r_summary.json`` and the plot
+    (:func:`fgbias.likelihood.cli.run_r_likelihoods`: one factorization, each curve the one
+    ``fgbias likelihood SEPDIR --param r`` gives that map).  Returns ``{"maps": {label: summary}}``.
+    """
+    from fgbias.likelihood.cli import run_r_likelihoods
+
+    seps = {label: Path(p) / "separation" for label, p in zip(params["labels"], inputs.values())}
+    out = Path(workdir) / "likelihood"
+    out.mkdir()
+    summaries = run_r_likelihoods(seps, out, tau=params.get("tau", 0.1), noise=params.get("noise"))
+    for s in summaries.values():
+        s.pop("provenance", None)
+        s.pop("inputs", None)
+    return {"maps": summaries}
+
+
+def r_summary(results: dict, cell, noise: str | None = None) -> dict:
+    """The r likelihood summary of a study cell (``fgbias.study.paper.CellTasks``): its first
+    hand-off's, or that of ``noise``."""
+    task = cell.like_r if noise is None else cell.like_r_by[noise]
+    return results[task.key].summary["maps"][cell.r_label]
+
+
+def r_curve_dir(results: dict, cell, noise: str | None = None) -> Path:
+    """The folder holding a cell's ``r_grid.csv``, ``r_summary.json`` and plot."""
+    task = cell.like_r if noise is None else cell.like_r_by[noise]
+    return Path(results[task.key].path) / "likelihood" / cell.r_label
 
 
 def read_curve(path: Path) -> dict[str, np.ndarray]:
