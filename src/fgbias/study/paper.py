@@ -70,6 +70,10 @@ class StudyConfig:
     #: channels (the paper's Planck).  Only cases on the default Planck channels whose model
     #: names no channels can be re-observed; the others are refused before anything runs.
     instrument: tuple[str, ...] | None = None
+    #: the study file's name and description (fgbias.study.studyfile): labels only, left out of
+    #: the comparison and of as_dict, so they change neither the fingerprint nor the cache
+    name: str = field(default="paper", compare=False)
+    description: str = field(default="", compare=False)
 
     def __post_init__(self) -> None:
         from fgbias.separation.handoff import check_handoff_name
@@ -486,8 +490,11 @@ def _run_locked(out, cfg, tasks, cells, executor, workers, scheduler, progress, 
     from fgbias.study.executors import run_tasks, stage_timings
     from fgbias.study.figures import make_figures
     from fgbias.study.report import write_report
+    from fgbias.study.studyformat import study_toml
 
     atomic_write_json(out / "study.json", {"fingerprint": cfg.fingerprint, "config": cfg.as_dict()})
+    # the study as run, every key explicit: `fgbias paper --study DIR/study.resolved.toml` runs it again
+    atomic_write_text(out / "study.resolved.toml", study_toml(cfg))
     t0 = time.perf_counter()
     results = run_tasks(tasks, ResultCache(out / "cache"), executor=executor, workers=workers, scheduler=scheduler,
                         progress=progress)

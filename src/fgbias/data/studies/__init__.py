@@ -1,0 +1,1 @@
+"""Built-in study files (fgbias.study.studyfile): ``fgbias paper --study NAME``."""
