@@ -13,12 +13,16 @@ from fgbias.errors import ConfigError
 
 def paper_cmd(
     out: Annotated[Path, typer.Option("--out", help="output folder (resumed if it holds this study)")] = Path("fgbias_paper"),
+    study: Annotated[str, typer.Option("--study", help="study file (TOML, format fgbias-study/1) or built-in study: "
+                                       "paper (the default) or litebird; the flags below override its keys where given")] = "paper",
     quick: Annotated[bool, typer.Option("--quick", help="reduced run at Nside 8 (a few minutes)")] = False,
-    realizations: Annotated[int, typer.Option("--realizations", help="independent seeds per case")] = 1,
-    seed: Annotated[int, typer.Option("--seed", help="base seed")] = 2012,
-    cases: Annotated[Optional[str], typer.Option("--cases", help="comma-separated case ids (default: the 16 of Table 1 and section 5.1; F5-I5 only when named)")] = None,
-    nside: Annotated[Optional[int], typer.Option("--nside", help="override the Nside (default 16; 8 with --quick)")] = None,
-    sampler: Annotated[str, typer.Option("--sampler", help="separation sampler: exact or gibbs")] = "exact",
+    realizations: Annotated[Optional[int], typer.Option("--realizations", help="independent seeds per case (default: the study's, 1)",
+                                                        show_default=False)] = None,
+    seed: Annotated[Optional[int], typer.Option("--seed", help="base seed (default: the study's, 2012)", show_default=False)] = None,
+    cases: Annotated[Optional[str], typer.Option("--cases", help="comma-separated case ids (default: the study's; paper: the 16 of Table 1 and section 5.1; F5-I5 only when named)")] = None,
+    nside: Annotated[Optional[int], typer.Option("--nside", help="override the Nside (default: the study's, 16; 8 with --quick)")] = None,
+    sampler: Annotated[Optional[str], typer.Option("--sampler", help="separation sampler: exact or gibbs (default: the study's, exact)",
+                                                   show_default=False)] = None,
     executor: Annotated[str, typer.Option("--executor", help="local, serial, dask or mpi")] = "local",
     workers: Annotated[Optional[int], typer.Option("--workers", help="worker processes")] = None,
     scheduler: Annotated[Optional[str], typer.Option("--scheduler", help="Dask scheduler address tcp://HOST:PORT")] = None,
@@ -27,25 +31,28 @@ def paper_cmd(
                                                                  "(default auto: response_sim where the indices are on "
                                                                  "patches, response per pixel); others (e.g. marginal) are computed "
                                                                  "side by side", show_default=False)] = None,
-    no_tau: Annotated[bool, typer.Option("--no-tau", help="skip the tau likelihood (r-only ensembles)")] = False,
-    r_inputs: Annotated[Optional[str], typer.Option("--r-inputs", help="comma-separated input r of the skies (default 0,0.1)",
+    tau: Annotated[Optional[bool], typer.Option("--tau/--no-tau", help="run the tau likelihood, or skip it (r-only ensembles; "
+                                                "default: the study's, run it)", show_default=False)] = None,
+    r_inputs: Annotated[Optional[str], typer.Option("--r-inputs", help="comma-separated input r of the skies (default: the study's; paper 0,0.1)",
                                                     show_default=False)] = None,
     instrument: Annotated[Optional[str], typer.Option("--instrument", help="observe every case with these presets or "
-                                                      "TOML files, comma-separated (e.g. litebird; default: the cases' own, Planck)",
+                                                      "TOML files, comma-separated (e.g. litebird; default: the study's; paper: the cases' own, Planck)",
                                                       show_default=False)] = None,
 ) -> None:
-    """Run every case of the paper's Table 1 for r = 0 and 0.1: table, figures, report."""
-    from fgbias.config import CASE_ORDER
-    from fgbias.study.paper import StudyConfig, quick_config, run_paper
+    """Run a study (default: every case of the paper's Table 1 for r = 0 and 0.1): table, figures, report.
 
-    if realizations < 1:
-        raise ConfigError(f"--realizations must be at least 1, got {realizations}")
-    if sampler not in ("exact", "gibbs"):
-        raise ConfigError(f"unknown sampler {sampler!r}: choose exact or gibbs")
+    The study is a study file or a built-in one (``--study``); every run writes it, resolved,
+    to ``OUT/study.resolved.toml``.
+    """
+    from fgbias.study.paper import run_paper
+    from fgbias.study.studyfile import study_config
+
     if scheduler is not None and executor == "local":
         executor = "dask"
-    ids = tuple(CASE_ORDER) if cases is None else tuple(c.strip() for c in cases.split(",") if c.strip())
-    kw = dict(cases=ids, realizations=realizations, seed=seed, sampler=sampler, tau_likelihood=not no_tau)
+    kw: dict = dict(realizations=realizations, seed=seed, sampler=sampler, nside=nside,
+                    tau_likelihood=tau)
+    if cases is not None:
+        kw["cases"] = tuple(c.strip() for c in cases.split(",") if c.strip())
     if r_inputs is not None:
         try:
             kw["r_inputs"] = tuple(float(x) for x in r_inputs.split(",") if x.strip())
@@ -59,9 +66,8 @@ def paper_cmd(
         kw["instrument"] = tuple(n.strip() for n in instrument.split(",") if n.strip())
         if not kw["instrument"]:
             raise ConfigError("--instrument needs one or more presets or TOML files")
-    if nside is not None:
-        kw["nside"] = nside
-    cfg = quick_config(**kw) if quick else StudyConfig(**kw)
+    # the study file first, then --quick's reduction, then the flags given (None: not given)
+    cfg = study_config(study, quick=quick, **kw)
     # the study's own log (stage timings); third-party loggers (healpy's INFO chatter) stay quiet
     log = logging.getLogger("fgbias")
     if not log.handlers:
@@ -75,7 +81,8 @@ def paper_cmd(
     res = run_paper(out, cfg, executor=executor, workers=workers, scheduler=scheduler,
                     progress=not no_progress and show_progress())
     t = res["timings"]
-    typer.echo(f"wrote {out}/table.md, table.json, table.csv, figures/ ({len(res['figures'])}), report.html "
+    typer.echo(f"wrote {out}/table.md, table.json, table.csv, figures/ ({len(res['figures'])}), report.html, "
+               f"study.resolved.toml "
                f"in {t['tasks_wall_s'] + t['figures_wall_s']:.0f} s")
     for stage, s in t["stages"].items():
         typer.echo(f"  {stage:16s} {s['tasks']:3d} tasks ({s['computed']} computed, {s['cached']} cached), "
