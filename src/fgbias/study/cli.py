@@ -41,8 +41,8 @@ def paper_cmd(
 ) -> None:
     """Run a study (default: every case of the paper's Table 1 for r = 0 and 0.1): table, figures, report.
 
-    The study is a study file or a built-in one (``--study``); every run writes it, resolved,
-    to ``OUT/study.resolved.toml``.
+    The study is a study file or a built-in one (--study); every run writes it, resolved, to
+    OUT/study.resolved.toml.
     """
     from fgbias.study.paper import run_paper
     from fgbias.study.studyfile import study_config
