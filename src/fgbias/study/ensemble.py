@@ -176,3 +176,83 @@ def ensemble_markdown(stats: list[dict]) -> str:
         cells = " | ".join(f"{_f(b['z2_mean'])} ({b['count_per_map']:.0f})" for b in s["z2_bins"])
         lines.append(f"| {s['case']} | {s['r_input']:g} | {_handoff(s)} | {s['z2_mean']:.3f} | {cells} |")
     return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------- paired mitigations
+
+
+def paired_from_biases(bx: np.ndarray, by: np.ndarray, given: float | None = None) -> dict:
+    """Paired statistics of two cases' per-realization biases (in sigma) on the same maps.
+
+    ``bias_x``/``bias_y`` mean, SE (``scatter / sqrt(N)``) and scatter (ddof 1); the paired
+    reduction ``b_x - b_y`` and ratio ``b_y / b_x`` the same way; their correlation; the least
+    squares line of ``b_y`` on ``b_x`` with its residual scatter (ddof 2) and, with ``given``,
+    its prediction of ``b_y`` for a realization whose ``b_x`` is ``given``.
+    """
+    bx, by = np.asarray(bx, dtype=float), np.asarray(by, dtype=float)
+    n = bx.size
+
+    def stat(v: np.ndarray) -> dict:
+        sd = float(np.std(v, ddof=1)) if n > 1 else None
+        return {"mean": float(np.mean(v)), "se": sd / math.sqrt(n) if sd is not None else None, "scatter": sd}
+
+    out = {"realizations": int(n), "bias_x": stat(bx), "bias_y": stat(by), "reduction": stat(bx - by),
+           "ratio": stat(by / bx), "per_realization": {"bias_x": bx.tolist(), "bias_y": by.tolist()}}
+    if n > 2:
+        slope, icpt = np.polyfit(bx, by, 1)
+        out.update(correlation=float(np.corrcoef(bx, by)[0, 1]), slope=float(slope), intercept=float(icpt),
+                   residual_scatter=float(np.std(by - (slope * bx + icpt), ddof=2)))
+        if given is not None:
+            out["given"] = {"bias_x": float(given), "bias_y_predicted": float(slope * given + icpt),
+                            "scatter": out["residual_scatter"]}
+    return out
+
+
+def paired_statistics(cfg, cells, results, baselines: dict[str, str | None]) -> list[dict]:
+    """One record per input r and pair ``X:Y`` of ``cfg.pairs`` (the study's first hand-off).
+
+    The paper compares a case and its mitigated twin on one simulation ("reduced from more than
+    2 sigma to 1 sigma", section 5.1); a study holds the same pairing in every realization, since X
+    and Y share every map and differ in the model.  The per-realization bias is the table's,
+    ``(mean_case - mean_baseline) / sigma_case`` against the case's baseline on the same
+    realization; :func:`paired_from_biases` gives the statistics, with ``cfg.pairs_given[X]``
+    as the bias of X at which Y is predicted.  ``baselines``: each case id's baseline id.
+    """
+    from fgbias.study.stages import r_summary
+
+    by = {(c.case, c.r, c.realization): c for c in cells}
+
+    def biases(cid: str, r: float) -> np.ndarray:
+        base = baselines[cid]
+        out = []
+        for k in range(cfg.realizations):
+            s, b = r_summary(results, by[(cid, r, k)]), r_summary(results, by[(base, r, k)])
+            out.append((s["mean"] - b["mean"]) / s["sigma"])
+        return np.asarray(out)
+
+    records = []
+    for r in cfg.r_inputs:
+        for pair in cfg.pairs:
+            x, y = pair.split(":")
+            rec = paired_from_biases(biases(x, r), biases(y, r), dict(cfg.pairs_given).get(x))
+            records.append({"r_input": float(r), "pair": pair, "x": x, "y": y, "noise": cfg.noise[0], **rec})
+    return records
+
+
+def paired_markdown(records: list[dict]) -> str:
+    """The paired statistics as a Markdown table (biases in sigma of r)."""
+
+    def ms(s: dict) -> str:
+        return f"{s['mean']:+.2f}" + (f" ± {s['se']:.2f} ({s['scatter']:.2f})" if s["se"] is not None else "")
+
+    lines = ["Per-realization bias of r in sigma against each case's baseline on the same maps; mean ± SE "
+             "(scatter) over the realizations.", "",
+             "| r_in | pair X:Y | N | bias X | bias Y | X − Y | Y / X | correlation | Y where X = v |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for rec in records:
+        g = rec.get("given")
+        pred = f"{g['bias_y_predicted']:+.2f} ± {g['scatter']:.2f} (v = {g['bias_x']:+.2f})" if g else "—"
+        corr = f"{rec['correlation']:.2f}" if "correlation" in rec else "—"
+        lines.append(f"| {rec['r_input']:g} | {rec['pair']} | {rec['realizations']} | {ms(rec['bias_x'])} "
+                     f"| {ms(rec['bias_y'])} | {ms(rec['reduction'])} | {ms(rec['ratio'])} | {corr} | {pred} |")
+    return "\n".join(lines) + "\n"

@@ -76,6 +76,11 @@ class StudyConfig:
     #: fgbias.separation.shift); False computes every (case, r) cell from scratch, the route the
     #: shared one is tested against.  Only the exact sampler shares (shift.shift_exact)
     share_exact_work: bool = True
+    #: outputs only (not in the fingerprint): pairs "X:Y" of a case and its mitigated twin on the
+    #: same maps, whose paired bias statistics are written to paired.json / paired.md
+    #: (fgbias.study.ensemble.paired_statistics), and for some X the bias at which Y is predicted
+    pairs: tuple[str, ...] = ()
+    pairs_given: tuple[tuple[str, float], ...] = ()
     #: the study file's name and description (fgbias.study.studyfile): labels only, left out of
     #: the comparison and of as_dict, so they change neither the fingerprint nor the cache
     name: str = field(default="paper", compare=False)
@@ -88,6 +93,10 @@ class StudyConfig:
             raise ConfigError(f"--noise needs one or more distinct hand-offs, got {','.join(self.noise) or 'none'}")
         for name in self.noise:
             check_handoff_name(name)
+        object.__setattr__(self, "pairs", tuple(self.pairs))
+        object.__setattr__(self, "pairs_given", tuple((str(k), float(v)) for k, v in
+                                                      (self.pairs_given.items() if isinstance(self.pairs_given, dict)
+                                                       else self.pairs_given)))
 
     def as_dict(self) -> dict:
         return {"format": STUDY_FORMAT, "cases": list(self.cases), "r_inputs": list(self.r_inputs), "tau": self.tau,
@@ -502,7 +511,22 @@ def validate_config(cfg: StudyConfig) -> None:
         from fgbias.instrument import combine
 
         combine(list(cfg.instrument))  # an unknown preset or a bad file: one line, before anything runs
-    resolve_cases(cfg.cases, cfg.instrument)
+    cases = {c.id: c for c in resolve_cases(cfg.cases, cfg.instrument)}
+    for pair in cfg.pairs:
+        parts = pair.split(":") if isinstance(pair, str) else []
+        if len(parts) != 2 or not all(parts):
+            raise ConfigError(f"a pair must read X:Y (a case and its twin), got {pair!r}")
+        for cid in parts:
+            if cid not in cases:
+                raise ConfigError(f"pair {pair}: case {cid} is not in the study")
+            if cases[cid].baseline is None:
+                raise ConfigError(f"pair {pair}: case {cid} is a baseline (it has no bias to pair)")
+    firsts = {p.split(":")[0] for p in cfg.pairs}
+    for key, value in cfg.pairs_given:
+        if key not in firsts:
+            raise ConfigError(f"pairs_given names {key}, which is the X of no pair")
+        if not math.isfinite(value):
+            raise ConfigError(f"pairs_given {key} must be a finite bias in sigma, got {value}")
 
 
 def run_paper(out: Path, cfg: StudyConfig, executor: str = "local", workers: int | None = None,
@@ -556,6 +580,13 @@ def _run_locked(out, cfg, tasks, cells, executor, workers, scheduler, progress, 
     ens = ensemble_statistics(cfg, cells, results)
     atomic_write_json(out / "ensemble.json", ens)
     atomic_write_text(out / "ensemble.md", ensemble_markdown(ens))
+    if cfg.pairs:
+        from fgbias.study.ensemble import paired_markdown, paired_statistics
+
+        baselines = {c.id: c.baseline for c in resolve_cases(cfg.cases, cfg.instrument)}
+        paired = paired_statistics(cfg, cells, results, baselines)
+        atomic_write_json(out / "paired.json", paired)
+        atomic_write_text(out / "paired.md", paired_markdown(paired))
     link_case_folders(out, cells, results)
     t1 = time.perf_counter()
     figures = make_figures(out, cfg, cells, results)

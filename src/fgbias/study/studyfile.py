@@ -46,6 +46,13 @@ given here, which is :class:`StudyConfig`'s own, so ``load_study("paper") == Stu
                                 # within the shipped spectra, 0.03-0.2)
     tau_likelihood = true       # also run the tau likelihood (false: r only, tau columns empty)
 
+    [outputs]                   # what the study writes besides its table (not in the fingerprint)
+    pairs = ["F:F2", "G:G2"]    # a case and its mitigated twin on the same maps: paired bias
+                                # statistics (fgbias.study.ensemble.paired_statistics) in
+                                # paired.json and paired.md; default []
+    pairs_given = {F = 2.1}     # for an X of a pair: the bias of X (sigma) at which the twin's is
+                                # predicted by the ensemble's regression; default {}
+
 File paths (instrument and case TOML files) are relative to the study file's folder; the
 resolved copy names them absolutely.  An unknown section or key, a value of the wrong type or out
 of range, or an unknown built-in name is a :class:`~fgbias.errors.ConfigError` (one line naming
@@ -183,6 +190,10 @@ def _check_value(key: Key, v, fields: dict) -> str | None:
             combine(list(v))
         except ConfigError as exc:
             return str(exc)
+    if key.field == "pairs_given":
+        for case, val in v.items():
+            if not _is_number(val) or not math.isfinite(val):
+                return f"{case} must be a finite bias in sigma, got {json.dumps(val, default=str)}"
     if key.field == "separation_options":
         for opt, val in v.items():
             if opt not in SEPARATION_OPTIONS:

@@ -58,6 +58,11 @@ KEYS: tuple[Key, ...] = (
     Key("likelihood", "tau", "tau", "float", "the fixed optical depth of the r likelihood (dimensionless, "
                                              "0.03-0.2: the shipped spectra)"),
     Key("likelihood", "tau_likelihood", "tau_likelihood", "bool", "also run the tau likelihood (false: r only)"),
+    Key("outputs", "pairs", "pairs", "list[str]", "pairs X:Y of a case and its mitigated twin on the same maps: "
+                                                  "paired bias statistics in paired.json / paired.md (not in the "
+                                                  "fingerprint)"),
+    Key("outputs", "pairs_given", "pairs_given", "table", "for some X of a pair, the bias of X (sigma) at which the "
+                                                          "twin's bias is predicted by the ensemble's regression"),
 )
 
 SECTIONS: tuple[str, ...] = tuple(dict.fromkeys(k.section for k in KEYS if k.section))
@@ -111,6 +116,8 @@ def _default_note(key: Key, defaults) -> str:
     if key.field is None or key.field in ("name", "description"):
         return ""
     v = getattr(defaults, key.field)
+    if key.field == "pairs_given":
+        v = dict(v)
     return f"; default {_value([] if v is None else v)}"
 
 
@@ -135,6 +142,8 @@ def study_toml(cfg, name: str | None = None, description: str | None = None) -> 
                 v = [] if v is None else list(v)
             if key.field in ("cases", "instrument"):
                 v = [_absolute(x) for x in v]
+            if key.field == "pairs_given":
+                v = dict(v)
             values[(key.section, key.name)] = v
     lines = [f"# fgbias study file, format {FORMAT}: every key explicit (keys, units and defaults:",
              "# the docstring of fgbias.study.studyfile). r and tau are dimensionless.",
