@@ -91,6 +91,15 @@ def compare_routes(shared_out, cell_out, cfg_kw: dict) -> dict:
     return worst
 
 
+def test_duplicate_or_empty_input_r_is_refused():
+    from fgbias.errors import ConfigError
+    from fgbias.study.paper import validate_config
+
+    for r_inputs in ((0.0, 0.0, 0.1), (0.1, 0.1000001), ()):
+        with pytest.raises(ConfigError, match="r-inputs"):
+            validate_config(StudyConfig(**{**QUICK, "r_inputs": r_inputs}))
+
+
 def test_task_graph_shares_the_separation_and_the_r_factorization():
     tasks, cells = build_tasks(StudyConfig(**QUICK, r_inputs=(0.0, 0.001, 0.1)))
     stages = [t.stage for t in tasks]
@@ -130,6 +139,38 @@ def test_shared_route_equals_the_per_cell_route(tmp_path):
         assert np.max(np.abs(ma - mb)) <= 1e-8 * np.std(mb), (a.case, a.r)
         if a.r > 0:
             assert a.separate.stage == "derive" and b.separate.stage == "separate"
+    # and so are its covariances (every hand-off's file), index maps and per-unit chi2
+    import healpy as hp
+
+    from fgbias.products import read_covariance
+
+    for a, b in zip(cs, cp):
+        if a.r == 0.0:
+            continue
+        da, db = rs[a.separate.key].path / "separation", rp[b.separate.key].path / "separation"
+        for f in sorted(db.glob("cmb_cov*.h5")):
+            ca, cb = read_covariance(da / f.name), read_covariance(f)
+            assert ca.kind == cb.kind
+            np.testing.assert_allclose(ca.variance, cb.variance, rtol=1e-8, err_msg=f"{a.case} {f.name}")
+            if cb.qu_covariance is not None:
+                np.testing.assert_allclose(ca.qu_covariance, cb.qu_covariance, rtol=1e-8,
+                                           atol=1e-8 * float(np.max(np.abs(cb.variance))))
+            for (ia, ma), (ib, mb) in zip(ca.blocks, cb.blocks):
+                assert np.array_equal(ia, ib)
+                np.testing.assert_allclose(ma, mb, rtol=1e-8, atol=1e-8 * float(np.max(np.abs(mb))))
+        for f in sorted(db.glob("beta_*.fits")) + [db / "chi2.fits"]:
+            ma, mb = (np.atleast_2d(hp.read_map(str(x), field=None, dtype=np.float64)) for x in (da / f.name, f))
+            np.testing.assert_allclose(ma, mb, rtol=1e-8, atol=1e-10, err_msg=f"{a.case} {f.name}")
+    # the shared task's curve of a map is the one `fgbias likelihood SEPDIR --param r` gives it
+    from fgbias.likelihood.cli import read_grid, run_likelihood
+
+    cell = next(c for c in cs if c.case == "F4" and c.r == 0.1)
+    alone = run_likelihood(rs[cell.separate.key].path / "separation", "r", tmp_path / "alone",
+                           noise=cell.like_r.params["noise"])
+    ga, gb = read_grid(tmp_path / "alone" / "r_grid.csv"), read_grid(r_curve_dir(rs, cell) / "r_grid.csv")
+    assert np.array_equal(ga["r"], gb["r"])
+    assert np.max(np.abs(ga["lnL"] - gb["lnL"])) <= LNL_TOL
+    assert alone["mean"] == pytest.approx(r_summary(rs, cell)["mean"], rel=REL_TOL)
     # skies that differ by more than their CMB are refused, not translated (case 2's sky is another)
     from fgbias.errors import FgbiasError
     from fgbias.study.stages import derive_separation_task

@@ -321,8 +321,6 @@ class PixelLikelihood:
         self.geometry: SignalGeometry = signal_geometry(nside, keep, lmax)
         self._rfactors: dict[float, _RFactor] = {}
         self._work: np.ndarray | None = None
-        # (data of every map, {(r, tau): dense values}, column) while r_curves_each runs
-        self._pool: tuple[np.ndarray, dict, int] | None = None
         self.setup_s = time.perf_counter() - t0
 
     # --- helpers ---------------------------------------------------------------------------
@@ -628,24 +626,12 @@ class PixelLikelihood:
         buf = self._workspace()
 
         def diff(x: float) -> np.ndarray:
-            e_lnl, e_quad = self._pooled_dense(x, fac.tau, data, buf)
+            e_lnl, e_quad = self._dense_at(x, fac.tau, data, self.total_covariance(x, fac.tau, out=buf))
             a_lnl, a_quad = fac.lnl(np.array([x]), y2)
             progress(1)
             return np.stack([e_lnl - a_lnl[:, 0], e_quad - a_quad[:, 0]], axis=1)
 
         return lowrank.fit_residual(fac.r0, lo, hi, diff, check_fraction=lowrank.R_CHECK_FRACTION)
-
-    def _pooled_dense(self, x: float, tau: float, data: np.ndarray, buf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Dense ``ln L`` and quadratic form at ``(x, tau)`` for ``data``; inside
-        :meth:`r_curves_each` the values of every map of the pool, computed once per node."""
-        if self._pool is None:
-            return self._dense_at(x, tau, data, self.total_covariance(x, tau, out=buf))
-        pool, memo, col = self._pool
-        key = (float(x), float(tau))
-        if key not in memo:
-            memo[key] = self._dense_at(x, tau, pool, self.total_covariance(x, tau, out=buf))
-        lnl, quad = memo[key]
-        return lnl[col:col + 1], quad[col:col + 1]
 
     def r_curves_each(self, maps, tau: float = 0.1, points: int = DEFAULT_R_POINTS) -> list[LikelihoodCurve]:
         """ln L(r) of each map exactly as :meth:`r_curve` computes it for that map alone.
@@ -653,11 +639,13 @@ class PixelLikelihood:
         For maps that share this covariance (issue 23: the maps of one separation at every input
         r).  Unlike :meth:`r_curves`, whose low-rank residual is fitted once on the union of the
         maps' ranges, each map gets its own grid, refinement and residual fit, so each curve is the
-        one a likelihood of that map alone returns (to rounding); what they share is the exact
-        work that does not depend on the map: the factor at ``tau`` (the low-rank setup, or the
-        dense eigendecomposition) and the dense Cholesky at every node two maps have in common
-        (the residual's anchor at the fiducial r at least), whose quadratic forms are evaluated
-        for all maps at once.
+        one a likelihood of that map alone returns (to rounding).  What the maps share is the
+        factor at ``tau`` (the low-rank setup: basis, projections and k x k factorization), built
+        once.  The residual's dense nodes are the map's own (they are placed on its range; the
+        anchor at the fiducial r needs none), so they are not shared.  Two cases rebuild the
+        factor for a later map: above :data:`SHARED_WORKSPACE_N` (Nside 32), where the factor's
+        Cholesky lives in the n x n buffer that the dense nodes overwrite, and after a map that
+        fell back to the dense form (one factor is cached); each curve is still exact.
 
         Parameters
         ----------
@@ -667,19 +655,8 @@ class PixelLikelihood:
             As for :meth:`r_curves`.
         """
         arr = np.asarray(maps, dtype=np.float64)
-        pool = self._data_matrix(arr)
-        memo: dict = {}
-        curves = []
-        try:
-            for col in range(pool.shape[1]):
-                self._pool = (pool, memo, col)
-                curves.append(self.r_curves(arr[col:col + 1], None, tau, points)[0])
-        finally:
-            self._pool = None
-        shared = sum(1 for _ in memo)
-        for c in curves:
-            c.timing["dense_nodes_pooled"] = int(shared)
-        return curves
+        self._data_matrix(arr)  # shape and finiteness, before any work
+        return [self.r_curves(arr[col:col + 1], None, tau, points)[0] for col in range(arr.shape[0])]
 
     def _auto_r_grid(self, fac: _RFactor, y2: np.ndarray, points: int) -> np.ndarray:
         r_max, base = DEFAULT_R_MAX, points

@@ -25,11 +25,15 @@ seed 101, r_in = 0 and 0.1 separated from scratch: the two mean maps differ by t
 difference to 2e-10 uK (rms of that difference 0.077 uK), the covariances agree to 5e-10
 relative.
 
-What it needs, checked by :func:`shift_exact`: the exact sampler (a Gibbs chain is the same map
-only in distribution: its inverse-CDF index draws see rounding-level differences, and a chain
-that drifts apart has other statistics per realization, so each r keeps its own Gibbs run) and
-the same noise, foregrounds and seeds in both skies (the study's simulation task draws them from
-streams that do not depend on r: :mod:`fgbias.sky.cmb`).
+What it needs: the exact sampler (:func:`shift_exact`), whose moments, covariances and index
+maps are deterministic functions of the index posterior, so that the translation reproduces them
+to rounding; a Gibbs chain is the translated one only in distribution (its index draws of one
+iteration condition the next, so a rounding-level difference in one inverse-CDF draw gives another
+chain), so each r keeps its own Gibbs run.  The exact sampler's own draws (``chain.h5``) invert a
+CDF on the grid too; they are translated as drawn and the study reads only the moments.  And the
+same noise, foregrounds, mask and seeds in both skies: the study's simulation task draws them from
+streams that do not depend on r (:mod:`fgbias.sky.cmb`), and ``fgbias.study.stages`` checks the
+two skies differ by their CMB alone before it translates.
 
 Files: :func:`write_shifted` copies a separation folder (:mod:`fgbias.separation.result`) with
 ``cmb_mean.fits`` and the CMB draws of ``chain.h5`` translated, every other file byte for byte,
@@ -105,7 +109,10 @@ def write_shifted(src: Path, dst: Path, delta: np.ndarray, record: dict) -> dict
             draws[...] = (np.asarray(draws[...], dtype=np.float64) + delta[None, None]).astype(draws.dtype)
             h5.attrs["derived"] = SHIFT_RULE
     summary = json.loads((src / "separation.json").read_text())
-    derived = {"rule": SHIFT_RULE, **record, "cmb_shift_rms_uK": float(np.sqrt(np.mean(delta ** 2))),
+    # the source folder named there is the other sky's; timings and settings are the base's
+    source = summary.pop("source", None)
+    derived = {"rule": SHIFT_RULE, **record, **({"source_of_base": source} if source else {}),
+               "timings": "those of the separation translated here (timings_s)", "cmb_shift_rms_uK": float(np.sqrt(np.mean(delta ** 2))),
                "cmb_shift_max_uK": float(np.max(np.abs(delta))), "units": "uK_CMB"}
     summary["derived"] = derived
     write_json(dst / "separation.json", summary)

@@ -506,6 +506,15 @@ def validate_config(cfg: StudyConfig) -> None:
                           f"got {cfg.samples}")
     if not cfg.cases:
         raise ConfigError("no case to run: --cases is empty")
+    from fgbias.study.stages import r_label
+
+    if not cfg.r_inputs:
+        raise ConfigError("no input r: --r-inputs is empty")
+    labels = [r_label(r) for r in cfg.r_inputs]
+    if len(set(labels)) != len(labels):
+        # one sky, task name and output folder per input r (r0.1_real0, likelihood/r0.1)
+        raise ConfigError(f"--r-inputs must be distinct values (as printed to 6 digits), got "
+                          f"{','.join(f'{r:g}' for r in cfg.r_inputs)}")
     check_nside(cfg.nside, 4, 64)
     if cfg.instrument:
         from fgbias.instrument import combine

@@ -81,11 +81,16 @@ def derive_separation_task(params: dict, inputs: dict[str, Path], workdir: Path)
     obs_from, obs_to = read_observation(sim_from / "sim"), read_observation(sim_to / "sim")
     rest = (obs_to.maps - cmb_to[None]) - (obs_from.maps - cmb_from[None])
     scale = float(np.sqrt(np.mean(obs_from.maps ** 2)))
+    how = "set share_exact_work = false in the study file"
     if (obs_to.names != obs_from.names or not np.array_equal(obs_to.sigma, obs_from.sigma)
-            or float(np.max(np.abs(rest))) > 1e-9 * scale):
+            or not np.array_equal(obs_to.mask, obs_from.mask) or float(np.max(np.abs(rest))) > 1e-9 * scale):
         raise FgbiasError(f"cannot derive the separation at r={params['r']:g} from r={params['r_from']:g}: the two "
-                          f"skies differ by more than their CMB (max {float(np.max(np.abs(rest))):.3g} uK_CMB); "
-                          f"run the study with share_exact_work=False")
+                          f"skies differ by more than their CMB (max {float(np.max(np.abs(rest))):.3g} uK_CMB); {how}")
+    import json
+
+    sampler = json.loads((sep / "separation" / "separation.json").read_text()).get("sampler")
+    if sampler != "exact":
+        raise FgbiasError(f"cannot derive a separation made by the {sampler} sampler by translation; {how}")
     out = Path(workdir) / "separation"
     out.mkdir()
     derived = write_shifted(sep / "separation", out, cmb_to - cmb_from,
@@ -107,9 +112,15 @@ def likelihood_r_task(params: dict, inputs: dict[str, Path], workdir: Path) -> d
     (:func:`fgbias.likelihood.cli.run_r_likelihoods`: one factorization, each curve the one
     ``fgbias likelihood SEPDIR --param r`` gives that map).  Returns ``{"maps": {label: summary}}``.
     """
+    from fgbias.errors import FgbiasError
     from fgbias.likelihood.cli import run_r_likelihoods
 
-    seps = {label: Path(p) / "separation" for label, p in zip(params["labels"], inputs.values())}
+    labels = list(params["labels"])
+    if len(set(labels)) != len(labels) or len(labels) != len(inputs):
+        # a repeated input collapses in the inputs mapping: refuse rather than pair wrongly
+        raise FgbiasError(f"likelihood_r_task needs one distinct label per separation, got {labels} for "
+                          f"{len(inputs)} inputs")
+    seps = {label: Path(p) / "separation" for label, p in zip(labels, inputs.values())}
     out = Path(workdir) / "likelihood"
     out.mkdir()
     summaries = run_r_likelihoods(seps, out, tau=params.get("tau", 0.1), noise=params.get("noise"))
