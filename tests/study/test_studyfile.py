@@ -251,3 +251,18 @@ def test_run_writes_the_resolved_study(tmp_path, capsys):
     assert main(["paper", "--out", str(out), "--executor", "serial", "--no-progress", "--study", str(resolved)]) == 0
     stages = [ln for ln in capsys.readouterr().out.splitlines() if " tasks (" in ln]
     assert stages and all("(0 computed," in ln for ln in stages), stages
+
+
+def test_case_file_in_a_study_runs_keyed_by_its_id(tmp_path):
+    """A case TOML named in a study is keyed by the id it declares (table, ensemble, cells)."""
+    text = resources.files("fgbias.data.cases").joinpath("case_C.toml").read_text()
+    case = tmp_path / "my_c.toml"
+    case.write_text(text.replace('id = "C"', 'id = "Cx"'))
+    study = _write(tmp_path, f'format = "{FORMAT}"\n[sky]\nnside = 4\nr_inputs = [0.1]\n'
+                             f'[cases]\nids = ["1", "my_c.toml"]\n[separation]\nsamples = 100\n'
+                             f'[likelihood]\ntau_likelihood = false\n', "s.toml")
+    out = tmp_path / "out"
+    assert main(["paper", "--study", str(study), "--out", str(out), "--executor", "serial", "--no-progress"]) == 0
+    rows = json.loads((out / "table.json").read_text())
+    assert [r["case"] for r in rows] == ["1", "Cx"] and rows[1]["r_bias_sigma"] is not None
+    assert [s["case"] for s in json.loads((out / "ensemble.json").read_text())] == ["1", "Cx"]

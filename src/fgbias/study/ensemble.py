@@ -124,7 +124,8 @@ def ensemble_statistics(cfg, cells, results) -> list[dict]:
     by = {(c.case, c.r, c.realization): c for c in cells}
     out = []
     for r in cfg.r_inputs:
-        for cid in cfg.cases:
+        # the cells' case ids, in the study's order (a case TOML is keyed by the id it declares)
+        for cid in dict.fromkeys(c.case for c in cells):
             mine = [by[(cid, r, k)] for k in range(cfg.realizations)]
             for noise in cfg.noise:
                 summ = [r_summary(results, c, noise) for c in mine]

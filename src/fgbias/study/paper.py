@@ -314,7 +314,8 @@ def aggregate(cfg: StudyConfig, cells: list[CellTasks], results: dict) -> list[d
     by = {(cell.case, cell.r, cell.realization): cell for cell in cells}
     rows = []
     for r in cfg.r_inputs:
-        for cid in cfg.cases:
+        # by case id: a case TOML named in the study is keyed by the id it declares
+        for cid in cases:
             case = cases[cid]
             mine = [by[(cid, r, k)] for k in range(cfg.realizations)]
             base = case.baseline
