@@ -169,8 +169,11 @@ def test_auto_is_response_sim_on_patches_and_response_per_pixel():
     _, cells = build_tasks(cfg)
     for cell in cells:
         patched = cell.case == "F4"
-        assert cell.separate.params.get("reference_sky", False) is patched
+        # the separation of the cell's sky, or the one it is translated from (fgbias.separation.shift)
+        sep = cell.separate if cell.separate.stage == "separate" else next(
+            c.separate for c in cells if c.case == cell.case and c.separate.stage == "separate")
+        assert sep.params.get("reference_sky", False) is patched
         assert cell.like_r.params["noise"] == ("response_sim" if patched else "response")
         assert cell.like_tau.params["noise"] == cell.like_r.params["noise"]
     plain = StudyConfig(cases=("2", "F4"), realizations=1, noise=("response",))
-    assert all("reference_sky" not in c.separate.params for c in build_tasks(plain)[1])
+    assert all("reference_sky" not in c.separate.params for c in build_tasks(plain)[1] if c.separate.stage == "separate")
