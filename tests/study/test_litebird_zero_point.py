@@ -6,7 +6,9 @@ LiteBIRD bands, r_in = 0.001 and 0, three hand-offs on the same maps.  The defau
 per pixel (``auto`` -> ``response``) must give an ensemble-mean ML r within 2 SE and 0.2 sigma
 of 0.001 with 68% coverage within 2 binomial SE of 0.68, at most 5% spurious 2-sigma detections
 at r_in = 0, and chi2/n within its scatter (the checks of :mod:`fgbias.study.ensemble`).  About
-an hour on 2 cores; the numbers are quoted in docs/litebird.md.  The CI-sized guards of the
+an hour on 2 cores; the numbers are quoted in docs/litebird.md.  Measured: test 1 passes every
+check; test 2 misses ``unbiased_ml`` (ML r +0.21 sigma at 30 realizations, +0.35 sigma and 3.2 SE at
+60: a real +1.6e-4 bias, docs/litebird.md section 4), the open item of issue 21.  The CI-sized guards of the
 numerics it rests on are tests/separation/test_narrow_posterior.py and the adaptive-grid tests
 of tests/likelihood.
 """
