@@ -216,10 +216,7 @@ def run_likelihood(
     cmb, cov, mk, mpath = _read_inputs(Path(sepdir), mask, noise)
     lik = PixelLikelihood(cmb, cov, mk, regularization=regularization, dense=dense, a_lens=a_lens)
     tag = param.replace(",", "_")
-    inputs = {"sepdir": str(Path(sepdir).resolve()), "mask": str(Path(mpath).resolve()),
-              "noise": noise, "covariance_kind": cov.kind, "n_pixels": int(lik.pixels.size), "n": int(lik.n),
-              "nside": int(lik.nside), "regularization_uK2": float(regularization),
-              "exact_dense": bool(dense), "a_lens": float(a_lens)}
+    inputs = _inputs_record(Path(sepdir), mpath, noise, cov, lik, regularization, dense, a_lens)
 
     if param == "r":
         curve = lik.r_curve(r_grid, tau=tau, points=points)
@@ -261,6 +258,15 @@ def _r_outputs(curve, tau: float, a_lens: float) -> tuple[dict, list, list[str],
     return summary, cols, header, comment
 
 
+def _inputs_record(sepdir: Path, mpath: Path, noise: str, cov, lik, regularization: float, dense: bool,
+                   a_lens: float) -> dict:
+    """The summary's ``inputs``: where the map, mask and covariance came from, and the sizes."""
+    return {"sepdir": str(Path(sepdir).resolve()), "mask": str(Path(mpath).resolve()),
+            "noise": noise, "covariance_kind": cov.kind, "n_pixels": int(lik.pixels.size), "n": int(lik.n),
+            "nside": int(lik.nside), "regularization_uK2": float(regularization),
+            "exact_dense": bool(dense), "a_lens": float(a_lens)}
+
+
 def _complete_summary(summary: dict, a_lens: float, a_lens_from: str, noise: str, requested: str,
                       fallback: str | None, inputs: dict) -> None:
     from fgbias.io import provenance
@@ -294,7 +300,7 @@ def run_r_likelihoods(sepdirs: dict[str, Path], out: Path, tau: float = 0.1, noi
     from fgbias.io import write_json
     from fgbias.likelihood.pixlike import PixelLikelihood
     from fgbias.likelihood.plot import plot_curve
-    from fgbias.products import covariance_filename
+    from fgbias.products import covariance_filename, read_cmb_mean
     from fgbias.separation.handoff import DEFAULT_HANDOFF, check_handoff_name
 
     if not sepdirs:
@@ -320,24 +326,20 @@ def run_r_likelihoods(sepdirs: dict[str, Path], out: Path, tau: float = 0.1, noi
     for label in labels[1:]:
         if simulation_a_lens(Path(sepdirs[label]))[0] != a_lens:
             raise FgbiasError(f"the separations {', '.join(labels)} were simulated with different A_lens")
-    maps, inputs = [], {}
-    for label in labels:
-        cmb, cov, mk, mpath = _read_inputs(Path(sepdirs[label]), None, chosen)
-        maps.append(cmb)
-        inputs[label] = {"sepdir": str(Path(sepdirs[label]).resolve()), "mask": str(Path(mpath).resolve()),
-                         "noise": chosen, "covariance_kind": cov.kind}
-    # the first folder's covariance and mask: byte for byte those of every other (checked above)
-    _, cov, mk, _ = _read_inputs(first, None, chosen)
+    # the first folder's covariance and mask are byte for byte those of every other (checked
+    # above): read once; of the others only the map
+    cmb, cov, mk, _ = _read_inputs(first, None, chosen)
+    maps = [cmb] + [read_cmb_mean(Path(sepdirs[label]) / "cmb_mean.fits") for label in labels[1:]]
     lik = PixelLikelihood(maps[0], cov, mk, a_lens=a_lens)
     curves = lik.r_curves_each(np.stack(maps), tau=tau, points=points)
     out = Path(out)
     summaries = {}
     for label, curve in zip(labels, curves):
         summary, cols, header, comment = _r_outputs(curve, tau, a_lens)
-        extra = {"n_pixels": int(lik.pixels.size), "n": int(lik.n), "nside": int(lik.nside),
-                 "regularization_uK2": 0.0, "exact_dense": False, "a_lens": float(a_lens),
-                 "shared_with": [lab for lab in labels if lab != label]}
-        _complete_summary(summary, a_lens, a_lens_from, chosen, requested, fallback, {**inputs[label], **extra})
+        sepdir = Path(sepdirs[label])
+        inputs = {**_inputs_record(sepdir, sepdir / "mask.fits", chosen, cov, lik, 0.0, False, a_lens),
+                  "shared_with": [lab for lab in labels if lab != label]}
+        _complete_summary(summary, a_lens, a_lens_from, chosen, requested, fallback, inputs)
         d = out / label
         d.mkdir(parents=True, exist_ok=False)
         _write_csv(d / "r_grid.csv", header, cols, comment)

@@ -593,7 +593,7 @@ def _run_locked(out, cfg, tasks, cells, executor, workers, scheduler, progress, 
     if cfg.pairs:
         from fgbias.study.ensemble import paired_markdown, paired_statistics
 
-        baselines = {c.id: c.baseline for c in resolve_cases(cfg.cases, cfg.instrument)}
+        baselines = {row["case"]: row["baseline"] for row in rows}
         paired = paired_statistics(cfg, cells, results, baselines)
         atomic_write_json(out / "paired.json", paired)
         atomic_write_text(out / "paired.md", paired_markdown(paired))

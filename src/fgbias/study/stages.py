@@ -65,14 +65,19 @@ def derive_separation_task(params: dict, inputs: dict[str, Path], workdir: Path)
     simulation at ``r``; writes ``separation/`` as :func:`separate_task` does
     (:func:`fgbias.separation.shift.write_shifted`: exact for the exact sampler).
     """
+    import json
+
+    from fgbias.errors import FgbiasError
     from fgbias.io import read_map
+    from fgbias.observation import read_observation
     from fgbias.separation.shift import write_shifted
     from fgbias.units import MAP_UNIT
 
-    from fgbias.errors import FgbiasError
-    from fgbias.observation import read_observation
-
     sep, sim_from, sim_to = (Path(p) for p in inputs.values())
+    how = "set share_exact_work = false in the study file"
+    sampler = json.loads((sep / "separation" / "separation.json").read_text()).get("sampler")
+    if sampler != "exact":
+        raise FgbiasError(f"cannot derive a separation made by the {sampler} sampler by translation; {how}")
     cmb_from = read_map(sim_from / "sim" / "truth" / "cmb.fits", to_unit=MAP_UNIT).maps
     cmb_to = read_map(sim_to / "sim" / "truth" / "cmb.fits", to_unit=MAP_UNIT).maps
     # the translation is exact only for skies that differ by their CMB alone: same noise, same
@@ -81,16 +86,10 @@ def derive_separation_task(params: dict, inputs: dict[str, Path], workdir: Path)
     obs_from, obs_to = read_observation(sim_from / "sim"), read_observation(sim_to / "sim")
     rest = (obs_to.maps - cmb_to[None]) - (obs_from.maps - cmb_from[None])
     scale = float(np.sqrt(np.mean(obs_from.maps ** 2)))
-    how = "set share_exact_work = false in the study file"
     if (obs_to.names != obs_from.names or not np.array_equal(obs_to.sigma, obs_from.sigma)
             or not np.array_equal(obs_to.mask, obs_from.mask) or float(np.max(np.abs(rest))) > 1e-9 * scale):
         raise FgbiasError(f"cannot derive the separation at r={params['r']:g} from r={params['r_from']:g}: the two "
                           f"skies differ by more than their CMB (max {float(np.max(np.abs(rest))):.3g} uK_CMB); {how}")
-    import json
-
-    sampler = json.loads((sep / "separation" / "separation.json").read_text()).get("sampler")
-    if sampler != "exact":
-        raise FgbiasError(f"cannot derive a separation made by the {sampler} sampler by translation; {how}")
     out = Path(workdir) / "separation"
     out.mkdir()
     derived = write_shifted(sep / "separation", out, cmb_to - cmb_from,

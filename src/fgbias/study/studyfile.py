@@ -134,6 +134,15 @@ def _resolve_path(value: str, base: Path | None) -> str:
     return str(p if p.is_absolute() else base / p)
 
 
+def _refusal(check, *args) -> str | None:
+    """The ConfigError message of ``check(*args)`` (a check borrowed from another module), or None."""
+    try:
+        check(*args)
+    except ConfigError as exc:
+        return str(exc)
+    return None
+
+
 def _check_value(key: Key, v, fields: dict) -> str | None:
     """The problem with the (typed) value of ``key``, or None; ranges and names, before any run."""
     if key.name == "format" and v != FORMAT:
@@ -169,27 +178,20 @@ def _check_value(key: Key, v, fields: dict) -> str | None:
         if len(set(v)) != len(v):
             return f"must be distinct, got {list(v)}"
         for cid in v:
-            try:
-                get_case(cid)
-            except ConfigError as exc:
-                return str(exc)
+            if (problem := _refusal(get_case, cid)):
+                return problem
     if key.field == "noise":
         from fgbias.separation.handoff import check_handoff_name
 
         if not v or len(set(v)) != len(v):
             return f"must be one or more distinct hand-offs, got {list(v)}"
         for name in v:
-            try:
-                check_handoff_name(name)
-            except ConfigError as exc:
-                return str(exc)
+            if (problem := _refusal(check_handoff_name, name)):
+                return problem
     if key.field == "instrument" and v:
         from fgbias.instrument import combine
 
-        try:
-            combine(list(v))
-        except ConfigError as exc:
-            return str(exc)
+        return _refusal(combine, list(v))
     if key.field == "pairs_given":
         for case, val in v.items():
             if not _is_number(val) or not math.isfinite(val):
@@ -203,10 +205,7 @@ def _check_value(key: Key, v, fields: dict) -> str | None:
         if "sim_draws" in v:
             from fgbias.separation.handoff import check_sim_draws
 
-            try:
-                check_sim_draws(v["sim_draws"])
-            except ConfigError as exc:
-                return str(exc)
+            return _refusal(check_sim_draws, v["sim_draws"])
     return None
 
 
