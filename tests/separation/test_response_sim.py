@@ -174,6 +174,7 @@ def test_auto_is_response_sim_on_patches_and_response_per_pixel():
             c.separate for c in cells if c.case == cell.case and c.separate.stage == "separate")
         assert sep.params.get("reference_sky", False) is patched
         assert cell.like_r.params["noise"] == ("response_sim" if patched else "response")
-        assert cell.like_tau.params["noise"] == cell.like_r.params["noise"]
+        if cell.like_tau is not None:  # the table's input r (tau_at "table")
+            assert cell.like_tau.params["noise"] == cell.like_r.params["noise"]
     plain = StudyConfig(cases=("2", "F4"), realizations=1, noise=("response",))
     assert all("reference_sky" not in c.separate.params for c in build_tasks(plain)[1] if c.separate.stage == "separate")

@@ -41,9 +41,10 @@ def _print(res):
 @pytest.fixture(scope="module")
 def ensemble(tmp_path_factory):
     cfg = quick_config(cases=("1",), realizations=8, noise=("response", "marginal"), tau_likelihood=False, samples=0)
-    res = run_paper(tmp_path_factory.mktemp("ens") / "study", cfg, executor="local", workers=2, progress=False)
+    out = tmp_path_factory.mktemp("ens") / "study"
+    res = run_paper(out, cfg, executor="local", workers=2, progress=False)
     _print(res)
-    return res
+    return {**res, "out": out, "cfg": cfg}
 
 
 def test_response_is_calibrated(ensemble):
@@ -95,3 +96,37 @@ def test_nside16_acceptance(tmp_path):
         assert _stats(res, case, 0.0, "response")["checks"]["spurious_ok"]
         m = _stats(res, case, 0.1, "marginal")
         assert 0.1 - m["r_ml"] > 3 * m["r_ml_se"]
+
+
+def test_coherent_residual_output(ensemble):
+    """The ensemble's coherent residual (fgbias.likelihood.residual) is the mean of the cells' own
+    m - CMB, and its predicted shift the function's on those maps; only the first hand-off has it."""
+    import numpy as np
+
+    from fgbias.io import read_map
+    from fgbias.likelihood.residual import residual_r_shift
+    from fgbias.products import read_cmb_mean, read_covariance
+    from fgbias.study.cache import ResultCache
+    from fgbias.study.paper import build_tasks
+
+    cfg, out = ensemble["cfg"], ensemble["out"]
+    _, cells = build_tasks(cfg)
+    cache = ResultCache(out / "cache")
+    mine = [c for c in cells if c.r == 0.1]
+    assert len({c.residual.key for c in mine}) == 1  # one task for the (case, r)
+    res, covs = [], []
+    for c in mine:
+        sep = cache.load(c.separate.key).path / "separation"
+        truth = read_map(cache.load(c.simulate.key).path / "sim" / "truth" / "cmb.fits").maps
+        res.append(read_cmb_mean(sep / "cmb_mean.fits") - truth)
+        covs.append(read_covariance(sep / "cmb_cov_response.h5"))
+    entry = cache.load(mine[0].residual.key)
+    written = read_map(entry.path / "residual" / "residual_mean.fits").maps
+    assert np.allclose(written, np.mean(res, axis=0), rtol=0, atol=1e-12)
+    mask = read_map(sep / "mask.fits", fields=(0,), unit="dimensionless").maps[0]
+    direct = residual_r_shift(np.array(res), covs, mask, r=0.1)
+    s = _stats(ensemble, "1", 0.1, "response")
+    assert s["residual"]["delta_r"] == pytest.approx(direct["delta_r"], rel=1e-10)
+    assert s["residual"]["realizations"] == 8 and "residual_r_ok" in s["checks"]
+    assert "residual" not in _stats(ensemble, "1", 0.1, "marginal")
+    assert "Coherent residual" in (out / "ensemble.md").read_text()

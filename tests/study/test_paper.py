@@ -68,10 +68,14 @@ def test_quick_end_to_end(quick_run):
     # every case (CASE_ORDER) for both input r, with finite numbers in every cell we report
     assert {(r["case"], r["r_input"]) for r in rows} == {(c, r) for c in CASE_ORDER for r in (0.0, 0.1)}
     for row in rows:
-        for key in ("r_mean", "r_sigma", "r_upper95", "tau_mean", "tau_sigma"):
+        # tau at the table's r (the largest input r) only: the sky the table's tau column reads
+        with_tau = row["r_input"] == 0.1
+        for key in ("r_mean", "r_sigma", "r_upper95") + (("tau_mean", "tau_sigma") if with_tau else ()):
             assert math.isfinite(row[key]), (row["case"], key)
+        if not with_tau:
+            assert row["tau_mean"] is None and row["tau_bias_sigma"] is None, row["case"]
         if row["baseline"] is not None:
-            assert math.isfinite(row["r_bias_sigma"]) and math.isfinite(row["tau_bias_sigma"])
+            assert math.isfinite(row["r_bias_sigma"]) and (not with_tau or math.isfinite(row["tau_bias_sigma"]))
         else:
             assert row["r_bias_sigma"] is None
         assert "paper_r_mean" in row and "paper_tau_mean" in row
@@ -202,3 +206,12 @@ def test_realizations_average_and_standard_error(tmp_path):
     assert row["tau_mean_se"] == pytest.approx(np.std(taus, ddof=1) / np.sqrt(3), rel=1e-12)
     dets = [summ[("C", 0.0, k)]["detection_sigma"] > 1.0 for k in range(3)]
     assert rows[("C", 0.0)]["r_detached_fraction"] == pytest.approx(np.mean(dets))
+    # Table 2 with realization errors, from the same rows and ensemble records
+    text = (out / "table_realizations.md").read_text()
+    (line,) = [ln for ln in text.splitlines() if ln.startswith("| (C)")]
+    ens = {(s["case"], s["r_input"], s["noise"]): s for s in res["ensemble"]}
+    g = ens[("C", 0.1, row["noise"])]
+    assert f"{row['r_bias_sigma']:+.2f} ± {row['r_bias_sigma_se']:.2f}" in line
+    assert f"{row['tau_mean']:.3f} ± {row['tau_mean_se']:.3f}" in line
+    assert g["r_mean"] == pytest.approx(row["r_mean"], rel=1e-12)
+    assert "Realizations per cell: 3" in text

@@ -100,6 +100,14 @@ def test_duplicate_or_empty_input_r_is_refused():
             validate_config(StudyConfig(**{**QUICK, "r_inputs": r_inputs}))
 
 
+def test_unknown_tau_at_is_refused():
+    from fgbias.errors import ConfigError
+    from fgbias.study.paper import validate_config
+
+    with pytest.raises(ConfigError, match="tau_at"):
+        validate_config(StudyConfig(**{**QUICK, "tau_at": "all"}))
+
+
 def test_task_graph_shares_the_separation_and_the_r_factorization():
     tasks, cells = build_tasks(StudyConfig(**QUICK, r_inputs=(0.0, 0.001, 0.1)))
     stages = [t.stage for t in tasks]
@@ -107,7 +115,15 @@ def test_task_graph_shares_the_separation_and_the_r_factorization():
     assert stages.count("separate") == n_case  # one per (case, realization), at r = 0
     assert stages.count("derive") == 2 * n_case  # the two other input r
     assert stages.count("likelihood_r") == n_case  # one hand-off: one factorization per case
-    assert stages.count("likelihood_tau") == 3 * n_case  # at fixed r = r_in: one per cell
+    # tau at fixed r = r_in: by default only the sky the table's tau column reads (the largest r)
+    assert stages.count("likelihood_tau") == n_case
+    assert {c.r for c in cells if c.like_tau is not None} == {0.1}
+    tasks_e, cells_e = build_tasks(StudyConfig(**QUICK, r_inputs=(0.0, 0.001, 0.1), tau_at="every"))
+    assert [t.stage for t in tasks_e].count("likelihood_tau") == 3 * n_case  # one per cell
+    # the table's tau is the same task either way
+    key = {(c.case, c.realization): c.like_tau.key for c in cells if c.like_tau is not None}
+    assert all(c.like_tau.key == key[(c.case, c.realization)] for c in cells_e if c.r == 0.1)
+    assert StudyConfig(tau_at="every").fingerprint != StudyConfig().fingerprint
     assert {c.like_r.key for c in cells if c.case == "1"} == {next(c.like_r.key for c in cells if c.case == "1")}
     # Gibbs keeps a separation and an r likelihood per cell (shift.shift_exact)
     tasks_g, _ = build_tasks(StudyConfig(**QUICK, sampler="gibbs"))

@@ -33,6 +33,9 @@ def paper_cmd(
                                                                  "side by side", show_default=False)] = None,
     tau: Annotated[Optional[bool], typer.Option("--tau/--no-tau", help="run the tau likelihood, or skip it (r-only ensembles; "
                                                 "default: the study's, run it)", show_default=False)] = None,
+    tau_at: Annotated[Optional[str], typer.Option("--tau-at", help="skies of the tau likelihood: table (the largest "
+                                                  "input r, the one the table reads) or every (each input r); default: "
+                                                  "the study's, table", show_default=False)] = None,
     r_inputs: Annotated[Optional[str], typer.Option("--r-inputs", help="comma-separated input r of the skies (default: the study's; paper 0,0.1)",
                                                     show_default=False)] = None,
     instrument: Annotated[Optional[str], typer.Option("--instrument", help="observe every case with these presets or "
@@ -50,7 +53,7 @@ def paper_cmd(
     if scheduler is not None and executor == "local":
         executor = "dask"
     kw: dict = dict(realizations=realizations, seed=seed, sampler=sampler, nside=nside,
-                    tau_likelihood=tau)
+                    tau_likelihood=tau, tau_at=tau_at)
     if cases is not None:
         kw["cases"] = tuple(c.strip() for c in cases.split(",") if c.strip())
     if r_inputs is not None:

@@ -34,7 +34,14 @@ For every (case, input r, hand-off) of a study with N realizations (``fgbias pap
     perfectly calibrated likelihood fails at low signal-to-noise: the prior r >= 0 pushes it up),
     ``coverage68_ok`` (within 2 binomial SE of 0.68), ``spurious_ok`` (r_in = 0: at most 5%
     within 2 binomial SE), ``chi2_ok`` (mean chi2/n within its per-map scatter sqrt(2/n) of 1;
-    ``chi2_per_n_se`` gives the ensemble's resolution beyond that).
+    ``chi2_per_n_se`` gives the ensemble's resolution beyond that), and ``residual_r_ok`` (the
+    coherent residual's predicted ML shift below 0.2 sigma) where ``residual`` is given;
+``residual``
+    (the study's first hand-off, 3 or more realizations) the coherent residual of the (case,
+    r_in): the ensemble mean of ``m - CMB``, its chi2 against ``N_bar / N`` (``chi2_per_dof``,
+    ``p_value``), and the ML r shift it predicts with its jackknife error (``delta_r``,
+    ``delta_r_se``; :mod:`fgbias.likelihood.residual`), to set beside the measured ``r_ml - r_in``:
+    a bias the residual explains is a map error that every realization shares.
 """
 
 from __future__ import annotations
@@ -62,8 +69,9 @@ def _inside(interval, x: float) -> bool:
     return bool(lo <= x <= hi)
 
 
-def cell_statistics(r_in: float, summaries: list[dict], diagnostics: list[dict]) -> dict:
-    """Ensemble statistics of one (case, r_in, hand-off) from its N per-realization records."""
+def cell_statistics(r_in: float, summaries: list[dict], diagnostics: list[dict], residual: dict | None = None) -> dict:
+    """Ensemble statistics of one (case, r_in, hand-off) from its N per-realization records and,
+    when given, the coherent residual of its realizations (:func:`fgbias.study.stages.residual_task`)."""
     n = len(summaries)
     out: dict = {"realizations": n, "r_input": r_in}
     out["r_mean"], out["r_mean_se"], out["r_scatter"] = _mean_se([s["mean"] for s in summaries])
@@ -113,6 +121,10 @@ def cell_statistics(r_in: float, summaries: list[dict], diagnostics: list[dict])
             checks["spurious_ok"] = bool(out["spurious_2sigma"] <= SPURIOUS_MAX + 2 * out["spurious_2sigma_se"])
         # "within its expected scatter": the per-map standard deviation sqrt(2/n)
         checks["chi2_ok"] = bool(abs(out["chi2_per_n"] - 1.0) < out["chi2_per_n_expected_sd"])
+    if residual is not None:
+        out["residual"] = dict(residual)
+        # the shift a shared map error predicts, against the same 0.2 sigma as the ML bias
+        checks["residual_r_ok"] = bool(abs(residual["delta_r"]) < 0.2 * out["sigma_mean"])
     out["checks"] = checks
     return out
 
@@ -130,8 +142,10 @@ def ensemble_statistics(cfg, cells, results) -> list[dict]:
             for noise in cfg.noise:
                 summ = [r_summary(results, c, noise) for c in mine]
                 diag = [results[c.diagnose_by[noise].key].summary for c in mine]
+                task = mine[0].residual
+                res = results[task.key].summary if task is not None and noise == cfg.noise[0] else None
                 out.append({"case": cid, "noise": noise, "handoff": mine[0].like_r_by[noise].params["noise"],
-                            **cell_statistics(float(r), summ, diag)})
+                            **cell_statistics(float(r), summ, diag, res)})
     return out
 
 
@@ -176,6 +190,21 @@ def ensemble_markdown(stats: list[dict]) -> str:
     for s in stats:
         cells = " | ".join(f"{_f(b['z2_mean'])} ({b['count_per_map']:.0f})" for b in s["z2_bins"])
         lines.append(f"| {s['case']} | {s['r_input']:g} | {_handoff(s)} | {s['z2_mean']:.3f} | {cells} |")
+    with_res = [s for s in stats if s.get("residual")]
+    if with_res:
+        lines += ["", "Coherent residual: the ensemble mean of m - CMB (the map error every realization shares), its "
+                  "chi² against N/N_real, and the ML r shift it predicts to first order (fgbias.likelihood.residual; "
+                  "± jackknife), beside the measured bias of the ML r:", "",
+                  "| case | r_in | hand-off | N | rms (uK) | χ²/dof | p | predicted Δr_ML ± SE | measured r_ML − r_in ± SE "
+                  "| predicted / σ |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for s in with_res:
+            q = s["residual"]
+            rf = _r_format(s["sigma_mean"])
+            se = "—" if q["delta_r_se"] is None else rf.format(q["delta_r_se"])
+            lines.append(f"| {s['case']} | {s['r_input']:g} | {_handoff(s)} | {q['realizations']} | {q['rms_uK']:.4f} "
+                         f"| {q['chi2_per_dof']:.3f} | {q['p_value']:.1e} | {rf.format(q['delta_r'])} ± {se} "
+                         f"| {rf.format(s['r_ml'] - s['r_input'])} ± {_f(s['r_ml_se'], rf)} "
+                         f"| {q['delta_r'] / s['sigma_mean']:+.2f} |")
     return "\n".join(lines) + "\n"
 
 
@@ -257,3 +286,98 @@ def paired_markdown(records: list[dict]) -> str:
         lines.append(f"| {rec['r_input']:g} | {rec['pair']} | {rec['realizations']} | {ms(rec['bias_x'])} "
                      f"| {ms(rec['bias_y'])} | {ms(rec['reduction'])} | {ms(rec['ratio'])} | {corr} | {pred} |")
     return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------- Table 2 with realization errors
+
+
+def _pm(mean, se, fmt="{:.3f}") -> str:
+    if mean is None:
+        return "—"
+    return fmt.format(mean) + (f" ± {fmt.format(se)}" if se is not None else "")
+
+
+def _bias(mean, se) -> str:
+    if mean is None:
+        return "---"
+    return f"{mean:+.2f}" + (f" ± {se:.2f}" if se is not None else "")
+
+
+def _paper_z(paper, mean, se, n: int) -> str:
+    """``(paper - mean) / sqrt(scatter^2 + se^2)``: is the paper's one-realization bias a plausible
+    draw from our distribution of paired biases (scatter ``se sqrt(n)``)?  '—' if not numeric."""
+    try:
+        p = float(str(paper).replace("−", "-"))
+    except (TypeError, ValueError):
+        return "—"
+    if mean is None or se is None:
+        return "—"
+    return f"{(p - mean) / math.sqrt(se**2 * n + se**2):+.1f}"
+
+
+def realization_markdown(rows: list[dict], stats: list[dict], note: str = "") -> str:
+    """Table 2 of a multi-realization study, every number with its realization error.
+
+    From the study's table rows (:func:`fgbias.study.paper.aggregate`) and its ensemble records
+    (:func:`ensemble_statistics`): per case, at the largest input r the realization mean of the
+    posterior mean +- its standard error (and the mean posterior sigma) for every hand-off, the
+    paired bias +- SE beside the paper's and ``z`` of the paper's value against our distribution
+    of biases (the paper's Table 2 is one realization); at r_in = 0 the mean +- SE, the mean 95%
+    upper limit and the fraction of realizations detached from 0; tau +- SE and its bias.
+    ``note`` is appended to the heading line (e.g. where the other hand-offs come from).
+    """
+    if not rows:
+        return ""
+    noises = list(rows[0]["by_noise"])
+    primary = rows[0]["noise"]
+    alts = [n for n in noises if n != primary]
+    n_real = rows[0]["realizations"]
+    r_hi = max((float(r["r_input"]) for r in rows if r["r_input"] > 0), default=None)
+    by = {(r["case"], float(r["r_input"])): r for r in rows}
+    ens = {(s["case"], float(s["r_input"]), s["noise"]): s for s in stats}
+    sig = [s["sigma_mean"] for s in stats if s.get("sigma_mean")]
+    rf = _r_format(min(sig)) if sig else "{:.4f}"
+    hi = f"{r_hi:g}" if r_hi is not None else "—"
+    head = ["Test", f"r (r={hi}): {primary}", "paper", f"bias (σ): {primary}", "paper"]
+    for a in alts:
+        head += [f"r (r={hi}): {a}", f"bias (σ): {a}"]
+    head += ["paper − ours (z)", f"r (r=0): {primary}", "detached", "paper", f"τ: {primary}", "paper", "τ bias (σ)",
+             "paper"]
+    out = [f"Realizations per cell: {n_real}. Values: realization mean ± standard error of that mean; σ is the mean "
+           f"posterior width of one realization.{(' ' + note) if note else ''}", "",
+           "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for cid in dict.fromkeys(r["case"] for r in rows):
+        r1 = by.get((cid, r_hi)) if r_hi is not None else None
+        r0 = by.get((cid, 0.0))
+        ref = r1 or r0
+        cells = [f"({cid}) {ref['name']}"]
+
+        def r_cell(noise: str, r_in: float) -> str:
+            g = ens.get((cid, r_in, noise))
+            return "—" if g is None else f"{_pm(g['r_mean'], g.get('r_mean_se'), rf)} (σ {rf.format(g['sigma_mean'])})"
+
+        if r1 is not None:
+            paper = (_pm(r1["paper_r_mean"], r1["paper_r_sigma"]) if r1.get("paper_r_mean") is not None else "—")
+            cells += [r_cell(primary, r_hi), paper, _bias(r1["r_bias_sigma"], r1["r_bias_sigma_se"]),
+                      str(r1.get("paper_r_bias_sigma") or "—")]
+            for a in alts:
+                c = r1["by_noise"][a]
+                cells += [r_cell(a, r_hi), _bias(c["r_bias_sigma"], c["r_bias_sigma_se"])]
+            cells.append(_paper_z(r1.get("paper_r_bias_sigma"), r1["r_bias_sigma"], r1["r_bias_sigma_se"], n_real))
+        else:
+            cells += ["—"] * (5 + 2 * len(alts))
+        if r0 is not None:
+            g0 = ens.get((cid, 0.0, primary))
+            paper0 = (_pm(r0["paper_r_mean"], r0["paper_r_sigma"]) if r0.get("paper_r_mean") is not None
+                      else (f"< {r0['paper_r_upper95']:.2f}" if r0.get("paper_r_upper95") is not None else "—"))
+            mean0 = _pm(g0["r_mean"], g0.get("r_mean_se"), rf) if g0 else "—"
+            cells += [f"{mean0} (< {rf.format(r0['r_upper95'])})", f"{r0['r_detached_fraction']:.2f}", paper0]
+        else:
+            cells += ["—", "—", "—"]
+        tau_row = ref  # the table's tau: the sky at the largest input r (StudyConfig.tau_at)
+        cells += [_pm(tau_row.get("tau_mean"), tau_row.get("tau_mean_se")),
+                  _pm(tau_row.get("paper_tau_mean"), tau_row.get("paper_tau_sigma")),
+                  _bias(tau_row.get("tau_bias_sigma"), tau_row.get("tau_bias_sigma_se")),
+                  str(tau_row.get("paper_tau_bias_sigma") or "—")]
+        out.append("| " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"

@@ -27,6 +27,7 @@ Definitions (the paper's, section 4 and Table 2):
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 import json
@@ -44,6 +45,8 @@ from fgbias.study.tasks import Task, canonical_json
 
 R_INPUTS = (0.0, 0.1)
 TAU_INPUT = 0.1
+#: Fewest realizations for the coherent-residual output (its jackknife error needs three).
+RESIDUAL_MIN_REALIZATIONS = 3
 STUDY_FORMAT = "fgbias-paper-study/1"
 
 
@@ -66,6 +69,11 @@ class StudyConfig:
     noise: tuple[str, ...] = (DEFAULT_HANDOFF,)
     #: run the tau likelihood (``--no-tau`` leaves it out: r-only ensembles, tau columns empty)
     tau_likelihood: bool = True
+    #: which skies get the tau likelihood (at fixed r = their r_in): ``"table"`` (default) those
+    #: of the largest input r only, the one the table's tau column reads (the paper's Table 2 has
+    #: one tau per test); ``"every"`` each (case, r) cell.  The tau likelihood takes S(tau, r_in)
+    #: + N, a factorization per tau point that no other input r can share (docs/choices.md)
+    tau_at: str = "table"
     #: observe every case with these instrument presets or TOML files instead of the case's own
     #: (``--instrument litebird``: the future-mission study, issue 21); None keeps the cases'
     #: channels (the paper's Planck).  Only cases on the default Planck channels whose model
@@ -81,6 +89,10 @@ class StudyConfig:
     #: (fgbias.study.ensemble.paired_statistics), and for some X the bias at which Y is predicted
     pairs: tuple[str, ...] = ()
     pairs_given: tuple[tuple[str, float], ...] = ()
+    #: outputs only (not in the fingerprint): with RESIDUAL_MIN_REALIZATIONS or more
+    #: realizations, the coherent residual of every (case, r) -- the ensemble mean of m - CMB,
+    #: its chi2 and the ML r shift it predicts (fgbias.likelihood.residual) -- in ensemble.json/md
+    residual: bool = True
     #: the study file's name and description (fgbias.study.studyfile): labels only, left out of
     #: the comparison and of as_dict, so they change neither the fingerprint nor the cache
     name: str = field(default="paper", compare=False)
@@ -107,7 +119,17 @@ class StudyConfig:
                 **({"instrument": list(self.instrument)} if self.instrument else {}),
                 # the shared and the per-cell routes give the same numbers (to 1e-8 in ln L): the
                 # default leaves the fingerprint as it was, the per-cell route is marked
-                **({} if self.share_exact_work else {"share_exact_work": False})}
+                **({} if self.share_exact_work else {"share_exact_work": False}),
+                # tau at the table's r only (the default) leaves every number the table shows as it
+                # was; tau at every input r adds rows' tau columns, marked
+                **({} if self.tau_at == "table" else {"tau_at": self.tau_at})}
+
+    @property
+    def tau_r_inputs(self) -> tuple[float, ...]:
+        """The input r whose skies get the tau likelihood (:attr:`tau_at`; none without it)."""
+        if not self.tau_likelihood:
+            return ()
+        return tuple(self.r_inputs) if self.tau_at == "every" else (max(self.r_inputs),)
 
     @property
     def fingerprint(self) -> str:
@@ -161,6 +183,9 @@ class CellTasks:
     diagnose_by: dict = field(default_factory=dict)
     #: this cell's curve in its r likelihood task (stages.r_label): ``likelihood/<label>/``
     r_label: str = ""
+    #: the coherent residual of this (case, r) over all realizations (stages.residual_task), one
+    #: task shared by the cells of every realization; None below RESIDUAL_MIN_REALIZATIONS
+    residual: Task | None = None
 
 
 def cell_handoffs(cfg: StudyConfig, case: CaseConfig) -> dict[str, str]:
@@ -183,8 +208,9 @@ def build_tasks(cfg: StudyConfig) -> tuple[list[Task], list[CellTasks]]:
     ``derive`` task, and per hand-off one r likelihood task for the maps of every r (one
     factorization: :func:`fgbias.likelihood.cli.run_r_likelihoods`); otherwise (Gibbs, or
     ``share_exact_work=False``) a separation and an r likelihood per (c, r).  The tau
-    likelihood is per (c, r) in both routes: it is taken at fixed r = r_in, so each input r has
-    its own ``S(tau, r_in) + N``.
+    likelihood is taken at fixed r = r_in, so each input r has its own ``S(tau, r_in) + N``: it
+    runs for the cells of :attr:`StudyConfig.tau_r_inputs` only (by default the largest input r,
+    the sky the table's tau column reads), in both routes.
     """
     from fgbias.separation.shift import shift_exact
     from fgbias.study import stages
@@ -248,7 +274,7 @@ def build_tasks(cfg: StudyConfig) -> tuple[list[Task], list[CellTasks]]:
                 lt = (Task(name=f"likelihood_tau/case={case.id}/r={r:g}/real={k}",
                            func="fgbias.study.stages:likelihood_task",
                            params={"param": "tau", "r": r, "noise": handoff[cfg.noise[0]]}, deps=(seps[r].key,),
-                           code_deps=stages.LIKE_CODE) if cfg.tau_likelihood else None)
+                           code_deps=stages.LIKE_CODE) if r in cfg.tau_r_inputs else None)
                 diag = {}
                 for noise in cfg.noise:
                     # the tau likelihood of this hand-off at the input r has factorized S(r, tau) + N
@@ -262,6 +288,19 @@ def build_tasks(cfg: StudyConfig) -> tuple[list[Task], list[CellTasks]]:
                 add(sims[r], seps[r], *like_r[group].values(), lt, *diag.values())
                 cells[(k, r, case.id)] = CellTasks(case.id, r, k, sims[r], seps[r], like_r[group][cfg.noise[0]], lt,
                                                    like_r[group], diag, stages.r_label(r))
+    if cfg.residual and cfg.realizations >= RESIDUAL_MIN_REALIZATIONS:
+        # per (case, r): the ensemble's mean map error and the r it predicts (first hand-off)
+        for case in cases:
+            for r in cfg.r_inputs:
+                mine = [cells[(k, r, case.id)] for k in range(cfg.realizations)]
+                task = Task(name=f"residual/case={case.id}/r={r:g}/noise={mine[0].like_r.params['noise']}",
+                            func="fgbias.study.stages:residual_task",
+                            params={"r": r, "tau": cfg.tau, "noise": mine[0].like_r.params["noise"]},
+                            deps=tuple(key for c in mine for key in (c.simulate.key, c.separate.key)),
+                            code_deps=stages.LIKE_CODE)
+                add(task)
+                for c in mine:
+                    cells[(c.realization, r, case.id)] = dataclasses.replace(c, residual=task)
     # cells in the order (realization, input r, case), as the table reads them
     order = [cells[(k, r, c.id)] for k in range(cfg.realizations) for r in cfg.r_inputs for c in cases]
     return list(tasks.values()), order
@@ -329,7 +368,7 @@ def aggregate(cfg: StudyConfig, cells: list[CellTasks], results: dict) -> list[d
                 by_noise[noise]["chi2_per_n"] = float(np.mean([results[c.diagnose_by[noise].key].summary["chi2_per_n"]
                                                                for c in mine]))
                 by_noise[noise]["handoff"] = handoff[noise]
-            tau = [results[c.like_tau.key].summary for c in mine] if cfg.tau_likelihood else []
+            tau = [results[c.like_tau.key].summary for c in mine] if r in cfg.tau_r_inputs else []
             tb = ([(s["mean"] - results[b.like_tau.key].summary["mean"]) / s["sigma"] for s, b in zip(tau, theirs)]
                   if theirs is not None and tau else [])
             row = {"case": cid, "name": case.name, "category": case.category, "baseline": base, "r_input": r,
@@ -517,6 +556,8 @@ def validate_config(cfg: StudyConfig) -> None:
         raise ConfigError(f"--r-inputs must be distinct values (as printed to 6 digits), got "
                           f"{','.join(f'{r:g}' for r in cfg.r_inputs)}")
     check_nside(cfg.nside, 4, 64)
+    if cfg.tau_at not in ("table", "every"):
+        raise ConfigError(f"tau_at must be table (the largest input r only) or every (each input r), got {cfg.tau_at!r}")
     if cfg.instrument:
         from fgbias.instrument import combine
 
@@ -590,6 +631,11 @@ def _run_locked(out, cfg, tasks, cells, executor, workers, scheduler, progress, 
     ens = ensemble_statistics(cfg, cells, results)
     atomic_write_json(out / "ensemble.json", ens)
     atomic_write_text(out / "ensemble.md", ensemble_markdown(ens))
+    if cfg.realizations >= 2:
+        from fgbias.study.ensemble import realization_markdown
+
+        # Table 2 with every number's realization error (the paper's had one realization)
+        atomic_write_text(out / "table_realizations.md", realization_markdown(rows, ens))
     if cfg.pairs:
         from fgbias.study.ensemble import paired_markdown, paired_statistics
 

@@ -179,3 +179,43 @@ def diagnose_task(params: dict, inputs: dict[str, Path], workdir: Path) -> dict:
     tau_dir = rest[0] / "likelihood" if rest else None
     return diagnose(sim / "sim", sep / "separation", params["noise"], r=params["r"], tau=params.get("tau", 0.1),
                     tau_likedir=tau_dir)
+
+
+def residual_task(params: dict, inputs: dict[str, Path], workdir: Path) -> dict:
+    """The coherent residual of one (case, input r) over its realizations and the r it carries.
+
+    Inputs, in order: the simulation and the separation of each realization (``sim_0, sep_0,
+    sim_1, sep_1, ...``); params ``r`` (the input r), ``tau``, ``noise`` (the hand-off whose
+    covariance the likelihood uses).  Writes ``residual/residual_mean.fits``: the ensemble mean of
+    the posterior-mean CMB map less the input CMB (Q, U in uK_CMB), and returns
+    :func:`fgbias.likelihood.residual.residual_r_shift`'s summary.
+    """
+    from fgbias.errors import FgbiasError
+    from fgbias.io import read_map, write_map
+    from fgbias.likelihood.cli import simulation_a_lens
+    from fgbias.likelihood.residual import residual_r_shift
+    from fgbias.products import covariance_filename, read_cmb_mean, read_covariance
+    from fgbias.units import MAP_UNIT
+
+    folders = [Path(p) for p in inputs.values()]
+    if len(folders) % 2 or len(folders) < 4:
+        raise FgbiasError(f"residual_task needs (simulation, separation) pairs of >= 2 realizations, got "
+                          f"{len(folders)} inputs")
+    residuals, covs, mask, a_lens = [], [], None, None
+    for sim, sep in zip(folders[0::2], folders[1::2]):
+        sepdir = sep / "separation"
+        truth = read_map(sim / "sim" / "truth" / "cmb.fits", to_unit=MAP_UNIT).maps
+        residuals.append(read_cmb_mean(sepdir / "cmb_mean.fits") - truth)
+        covs.append(read_covariance(sepdir / covariance_filename(params["noise"])))
+        m = read_map(sepdir / "mask.fits", fields=(0,), unit="dimensionless").maps[0]
+        a = simulation_a_lens(sepdir)[0]
+        if mask is None:
+            mask, a_lens = m, a
+        elif not np.array_equal(m, mask) or a != a_lens:
+            raise FgbiasError(f"{sepdir} has another mask or A_lens than the first realization: no common residual")
+    res = np.array(residuals)
+    out = Path(workdir) / "residual"
+    out.mkdir()
+    write_map(out / "residual_mean.fits", res.mean(axis=0), MAP_UNIT,
+              extra={"NREAL": len(residuals), "RINPUT": float(params["r"]), "CONTENT": "mean of m - CMB_in"})
+    return residual_r_shift(res, covs, mask, r=params["r"], tau=params.get("tau", 0.1), a_lens=a_lens)

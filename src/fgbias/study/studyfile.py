@@ -45,6 +45,9 @@ given here, which is :class:`StudyConfig`'s own, so ``load_study("paper") == Stu
     tau = 0.1                   # the fixed optical depth of the r likelihood (dimensionless,
                                 # within the shipped spectra, 0.03-0.2)
     tau_likelihood = true       # also run the tau likelihood (false: r only, tau columns empty)
+    tau_at = "table"            # the skies of the tau likelihood, at fixed r = r_in: "table" (the
+                                # default) the largest input r only, the one the table's tau
+                                # column reads; "every": each input r (one S(tau, r_in) + N each)
 
     [outputs]                   # what the study writes besides its table (not in the fingerprint)
     pairs = ["F:F2", "G:G2"]    # a case and its mitigated twin on the same maps: paired bias
@@ -52,6 +55,9 @@ given here, which is :class:`StudyConfig`'s own, so ``load_study("paper") == Stu
                                 # paired.json and paired.md; default []
     pairs_given = {F = 2.1}     # for an X of a pair: the bias of X (sigma) at which the twin's is
                                 # predicted by the ensemble's regression; default {}
+    residual = true             # with >= 3 realizations: each (case, r)'s coherent residual, the
+                                # ensemble mean of m - CMB, its chi2 and the ML r shift it predicts
+                                # (fgbias.likelihood.residual) in ensemble.json / .md; default true
 
 File paths (instrument and case TOML files) are relative to the study file's folder; the
 resolved copy names them absolutely.  An unknown section or key, a value of the wrong type or out

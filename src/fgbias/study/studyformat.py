@@ -58,9 +58,15 @@ KEYS: tuple[Key, ...] = (
     Key("likelihood", "tau", "tau", "float", "the fixed optical depth of the r likelihood (dimensionless, "
                                              "0.03-0.2: the shipped spectra)"),
     Key("likelihood", "tau_likelihood", "tau_likelihood", "bool", "also run the tau likelihood (false: r only)"),
+    Key("likelihood", "tau_at", "tau_at", "str", "the skies of the tau likelihood (at fixed r = r_in): table = the "
+                                                 "largest input r only, the one the table's tau column reads; every = "
+                                                 "each input r"),
     Key("outputs", "pairs", "pairs", "list[str]", "pairs X:Y of a case and its mitigated twin on the same maps: "
                                                   "paired bias statistics in paired.json / paired.md (not in the "
                                                   "fingerprint)"),
+    Key("outputs", "residual", "residual", "bool", "with >= 3 realizations, the coherent residual of each (case, r): "
+                                                   "the ensemble mean of m - CMB, its chi2 and the ML r shift it "
+                                                   "predicts, in ensemble.json / ensemble.md (not in the fingerprint)"),
     Key("outputs", "pairs_given", "pairs_given", "table", "for some X of a pair, the bias of X (sigma) at which the "
                                                           "twin's bias is predicted by the ensemble's regression"),
 )
