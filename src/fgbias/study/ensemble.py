@@ -199,11 +199,11 @@ def ensemble_markdown(stats: list[dict]) -> str:
                   "| predicted / σ |", "|---|---|---|---|---|---|---|---|---|---|"]
         for s in with_res:
             q = s["residual"]
-            rf = _r_format(s["sigma_mean"])
-            se = "—" if q["delta_r_se"] is None else rf.format(q["delta_r_se"])
+            # shifts far below sigma: two significant digits each, whatever their size
+            se = "—" if q["delta_r_se"] is None else f"{q['delta_r_se']:.1e}"
             lines.append(f"| {s['case']} | {s['r_input']:g} | {_handoff(s)} | {q['realizations']} | {q['rms_uK']:.4f} "
-                         f"| {q['chi2_per_dof']:.3f} | {q['p_value']:.1e} | {rf.format(q['delta_r'])} ± {se} "
-                         f"| {rf.format(s['r_ml'] - s['r_input'])} ± {_f(s['r_ml_se'], rf)} "
+                         f"| {q['chi2_per_dof']:.3f} | {q['p_value']:.1e} | {q['delta_r']:+.2e} ± {se} "
+                         f"| {s['r_ml'] - s['r_input']:+.2e} ± {_f(s['r_ml_se'], '{:.1e}')} "
                          f"| {q['delta_r'] / s['sigma_mean']:+.2f} |")
     return "\n".join(lines) + "\n"
 
