@@ -80,6 +80,9 @@ class SynchrotronSim(_Strict):
     # description corrected by the test suite: a map whose header states no unit is refused
     template_fits: str | None = Field(None, description="user Q/U (or I/Q/U) template FITS at nu0; its header "
                                       "must state the unit (TUNITn/BUNIT, e.g. uK_RJ)")
+    # a one-ingredient swap of the amplitude alone (the paper's 0.1 uK at 100 GHz against ours:
+    # docs/paper_comparison.md); the mask is a shipped statistic, so it does not move with it
+    amplitude_scale: float = Field(1.0, gt=0, description="factor on the template's Q/U (1 = as shipped)")
 
 
 class DustSim(_Strict):
@@ -104,6 +107,9 @@ class DustSim(_Strict):
     q1_over_q2: float = Field(11.2, gt=0)
     template_fits: str | None = Field(None, description="user I/Q/U or Q/U template FITS at nu0; its header "
                                       "must state the unit (TUNITn/BUNIT)")
+    amplitude_scale: float = Field(1.0, gt=0, description="factor on the dust Q/U at nu0, after the polarization "
+                                   "construction (1 = as shipped; the angles, and so free-free and spinning dust, "
+                                   "do not change)")
 
     @field_validator("pol_fraction")
     @classmethod

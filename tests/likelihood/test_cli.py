@@ -107,6 +107,39 @@ def test_tau_curve_gives_the_diagnostic_its_exact_chi2(tmp_path, capsys):
     assert exact_chi2_from_tau_curve(tmp_path / "tau", s["noise"], 0.1, 0.1, sepdir=tmp_path / "other") is None
 
 
+def test_r_curve_gives_the_diagnostic_its_exact_chi2(tmp_path, capsys):
+    """The same from the r likelihood at fixed tau: exact at its fiducial r (0, the r = 0 cell
+    of every study; its dense nodes lie between grid points), nowhere else, and only for its own
+    tau and hand-off."""
+    from fgbias.study.diagnostics import exact_chi2_from_curve
+
+    cmb = white_noise_ensemble(8, 0.1, 0.42, 1, seed=23)[0]
+    cov, mask = diagonal_cov(8, 0.42), p06like_mask(8)
+    sep = _sepdir(tmp_path / "sep", cmb=cmb, cov=cov, mask=mask)
+    code, io = _run(["likelihood", sep, "--param", "r", "--out", tmp_path / "r"], capsys)
+    assert code == 0, io.err
+    s = json.loads((tmp_path / "r" / "r_summary.json").read_text())
+    header, grid = _read_csv(tmp_path / "r" / "r_grid.csv")
+    lik = PixelLikelihood(cmb, cov, mask)
+    exact = s["timing"]["exact_at"]
+    assert s["timing"]["method"] == "low-rank" and 0.0 in exact and len(exact) >= 3
+    # the nodes fall between grid points (the grid has no value there: None); r = 0 is on it
+    on_grid = [r for r in exact if np.min(np.abs(grid[:, 0] - r)) < 1e-9]
+    assert 0.0 in on_grid
+    for r in exact:
+        got = exact_chi2_from_curve(tmp_path / "r", "r", s["noise"], r, 0.1, sepdir=sep)
+        if r in on_grid:
+            assert got == pytest.approx(float(lik.chi2(r=r, tau=0.1)[0]), rel=1e-9, abs=0)
+        else:
+            assert got is None
+    off = next(r for r in grid[:, 0] if r > 0 and not any(abs(r - e) < 1e-9 for e in exact))
+    assert exact_chi2_from_curve(tmp_path / "r", "r", s["noise"], float(off), 0.1) is None
+    assert exact_chi2_from_curve(tmp_path / "r", "r", s["noise"], 0.0, 0.06) is None  # another tau
+    assert exact_chi2_from_curve(tmp_path / "r", "r", "no-such-hand-off", 0.0, 0.1) is None
+    assert exact_chi2_from_curve(tmp_path / "r", "tau", s["noise"], 0.0, 0.1) is None  # no tau curve there
+    assert exact_chi2_from_curve(tmp_path / "r", "r", s["noise"], 0.0, 0.1, sepdir=tmp_path / "other") is None
+
+
 def test_two_dimensional_output(tmp_path, capsys):
     sep = _sepdir(tmp_path / "sep")
     code, io = _run(["likelihood", sep, "--param", "r,tau", "--out", tmp_path / "rt", "--points", "201"], capsys)

@@ -51,6 +51,31 @@ def test_test1_power_laws(templates, ref) -> None:
     np.testing.assert_allclose(np.cos(2 * (gamma - templates.dust_angle)), 1.0, atol=1e-10)
 
 
+def test_amplitude_scale(templates, ref) -> None:
+    """``amplitude_scale`` multiplies one component's template and nothing else (the swap of
+    docs/paper_comparison.md): the other component, the CMB, the noise and the mask are those
+    of the unscaled sky, realization for realization."""
+    from fgbias.config import case_from_dict
+
+    base = get_case("2").model_dump(mode="json", exclude_none=True)
+    for comp, other, scale in (("synchrotron", "dust", 0.79), ("dust", "synchrotron", 1.7)):
+        data = {**base, "id": "2x", "baseline": None}
+        data["simulation"] = {**base["simulation"], comp: {**base["simulation"][comp], "amplitude_scale": scale}}
+        a = simulate(get_case("2"), 0.1, 5, nside=NSIDE)
+        b = simulate(case_from_dict(data, "test"), 0.1, 5, nside=NSIDE)
+        _close(b.components[comp], scale * a.components[comp])
+        np.testing.assert_array_equal(b.components[other], a.components[other])
+        np.testing.assert_array_equal(b.cmb, a.cmb)
+        np.testing.assert_array_equal(b.mask, a.mask)
+        noise_a = a.observation.maps - a.total
+        np.testing.assert_allclose(b.observation.maps - b.total, noise_a, rtol=0, atol=1e-9 * np.abs(noise_a).max())
+    from fgbias.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="amplitude_scale"):
+        case_from_dict({**base, "id": "2y", "baseline": None, "simulation": {
+            **base["simulation"], "synchrotron": {**base["simulation"]["synchrotron"], "amplitude_scale": 0.0}}}, "t")
+
+
 def test_test2_model4_synchrotron(templates, ref) -> None:
     sky = simulate(get_case("2"), 0.0, 0, nside=NSIDE)
     sync = _truth_rj(sky, "synchrotron", ref)

@@ -266,3 +266,19 @@ def test_case_file_in_a_study_runs_keyed_by_its_id(tmp_path):
     rows = json.loads((out / "table.json").read_text())
     assert [r["case"] for r in rows] == ["1", "Cx"] and rows[1]["r_bias_sigma"] is not None
     assert [s["case"] for s in json.loads((out / "ensemble.json").read_text())] == ["1", "Cx"]
+
+
+def test_case_file_baseline_is_another_case_file(tmp_path):
+    """A case file's baseline names the id another case file declares (not its path): both in
+    the study resolve; the baseline left out is one clear line."""
+    from fgbias.errors import ConfigError
+    from fgbias.study.paper import resolve_cases
+
+    text = resources.files("fgbias.data.cases").joinpath("case_2.toml").read_text()
+    (tmp_path / "base.toml").write_text(text.replace('id = "2"', 'id = "2z"'))
+    text = resources.files("fgbias.data.cases").joinpath("case_C.toml").read_text()
+    (tmp_path / "mis.toml").write_text(text.replace('id = "C"', 'id = "Cz"').replace('baseline = "1"', 'baseline = "2z"'))
+    cases = resolve_cases([str(tmp_path / "base.toml"), str(tmp_path / "mis.toml")])
+    assert [c.id for c in cases] == ["2z", "Cz"] and cases[1].baseline == "2z"
+    with pytest.raises(ConfigError, match="needs its baseline case 2z"):
+        resolve_cases(["1", str(tmp_path / "mis.toml")])

@@ -115,12 +115,12 @@ def build_foregrounds(sim: SimulationConfig, templates: Templates, nside: int) -
         qu = templates.sync_qu if s.template_fits is None else user_qu_template(s.template_fits, nside, s.nu0_ghz)[0]
         beta = templates.sync_beta if s.beta == "model4" else float(s.beta)
         curv = s.curvature if s.model == "curved_power_law" else 0.0
-        comps.append(Synchrotron(qu=qu, beta=beta, curvature=curv, nu0_ghz=s.nu0_ghz))
+        comps.append(Synchrotron(qu=s.amplitude_scale * qu, beta=beta, curvature=curv, nu0_ghz=s.nu0_ghz))
     d = sim.dust
     dqu = dust_qu(d, templates, nside)
     if d.enabled:
         two = dict(t2=d.t2_k, alpha1=d.alpha1, alpha2=d.alpha2, f1=d.f1, q1_over_q2=d.q1_over_q2)
-        comps.append(ThermalDust(qu=dqu, model=d.model, beta=d.beta, temperature_k=d.temperature_k,
+        comps.append(ThermalDust(qu=d.amplitude_scale * dqu, model=d.model, beta=d.beta, temperature_k=d.temperature_k,
                                  two_component=two, nu0_ghz=d.nu0_ghz))
     gamma = 0.5 * np.arctan2(dqu[1], dqu[0])
     if sim.freefree.enabled:

@@ -15,6 +15,18 @@ For one simulated sky, its separation and one hand-off (:mod:`fgbias.separation.
     residual).  The bins show *where* a covariance is wrong: the marginal one fails in the
     low-S/N pixels where the index prior dominates.
 
+``index``
+    the spectral parameters against the truth, per separation unit (a pixel, or a patch of
+    ``nside_beta``; Q and U apart unless ``qu_common``), for every fitted parameter the sky has
+    a true map of: ``z = (posterior mean - truth) / posterior sd`` with the truth of a patch the
+    mean of the true map over its pixels (so where the index varies inside a patch, ``z``
+    measures that physical bias too), pooled as ``n_far3`` of ``n_z`` beyond 3 (0.27% by chance
+    for a calibrated posterior), ``max_abs_z``, the mean bias ``mean - truth`` per parameter,
+    and ``near_bound`` (units whose posterior-mean index lies within one prior sigma of a
+    support bound: the separation's own diagnostic); the CMB residual rms per Stokes parameter
+    over the unmasked pixels (``rms_q_uK``, ``rms_u_uK``).  What ``scripts/patch_ensemble.py``
+    measured (issue 23, item 2).
+
 Uses the truth, so it is a diagnostic of the method, never a method.
 """
 
@@ -55,23 +67,75 @@ def residual_bins(z: np.ndarray, snr: np.ndarray, edges=SNR_EDGES) -> list[dict]
     return out
 
 
-def exact_chi2_from_tau_curve(likedir: Path, noise: str, r: float, tau: float,
-                              sepdir: Path | None = None) -> float | None:
-    """``chi2_per_n`` at ``(r, tau)`` from a tau likelihood folder, where that curve is exact there.
+#: The parameter prefixes of the simulator's truth files (``beta_synchrotron``, ...; the
+#: separation names the same parameter ``synchrotron_beta``), longest first.
+_TRUTH_PREFIXES = ("nu_peak", "curvature", "temperature", "beta")
 
-    The tau likelihood of the same map and hand-off at fixed ``r`` has already factorized
-    ``S(r, tau_0) + N`` (its low-rank form is exact at ``tau_0`` and at its dense nodes; the
-    dense form everywhere), so the diagnostic need not factorize it again.  Returns None when
-    the folder is for another separation (``sepdir``, when given), hand-off or r, was computed
-    with a regularization, or the curve is not exact at ``tau``.
+
+def index_recovery(simdir: Path, sepdir: Path) -> dict:
+    """The fitted spectral parameters against the truth, per unit (module docstring, ``index``)."""
+    import json
+
+    from fgbias.io import read_map
+    from fgbias.separation.model import make_geometry
+
+    simdir, sepdir = Path(simdir), Path(sepdir)
+    summary = json.loads((sepdir / "separation.json").read_text())
+    g = summary["geometry"]
+    geom = make_geometry(int(g["nside"]), int(g["nside_beta"]), bool(g["qu_common"]))
+    truth_by_name = {}
+    for path in sorted((simdir / "truth").glob("*.fits")):
+        stem = path.stem
+        for prefix in _TRUTH_PREFIXES:
+            if stem.startswith(prefix + "_"):
+                truth_by_name[f"{stem[len(prefix) + 1:]}_{prefix}"] = path
+                break
+    first = geom.patch_pixels[:, 0]
+    n_z = n_far3 = 0
+    max_z = 0.0
+    bias: dict[str, float] = {}
+    for name, meta in summary["parameters"].items():
+        stokes = name[-2:] if name[-2:] in ("_Q", "_U") else ""
+        base = name[: len(name) - len(stokes)]
+        if base not in truth_by_name:
+            continue  # a parameter the sky does not have (a fitted temperature of a power-law sky)
+        unit = meta.get("unit")
+        truth = read_map(truth_by_name[base], fields=(0,), unit=unit).maps[0][geom.patch_pixels].mean(axis=1)
+        mean = read_map(sepdir / f"beta_{name}_mean.fits", fields=(0,), unit=unit).maps[0][first]
+        sd = read_map(sepdir / f"beta_{name}_std.fits", fields=(0,), unit=unit).maps[0][first]
+        ok = sd > 0  # a unit the data fix exactly has no z
+        z = (mean[ok] - truth[ok]) / sd[ok]
+        n_z += int(z.size)
+        n_far3 += int(np.sum(np.abs(z) > 3.0))
+        max_z = max(max_z, float(np.max(np.abs(z)))) if z.size else max_z
+        bias[name] = float(np.mean(mean - truth))
+    diag = summary.get("diagnostics", {})
+    return {"n_units": int(g.get("n_units", 0)), "near_bound": diag.get("units_near_bound"),
+            "n_z": n_z, "n_far3": n_far3, "max_abs_z": max_z, "bias": bias}
+
+
+def exact_chi2_from_curve(likedir: Path, param: str, noise: str, r: float, tau: float,
+                          sepdir: Path | None = None) -> float | None:
+    """``chi2_per_n`` at ``(r, tau)`` from a likelihood folder of ``param``, where that curve is exact there.
+
+    A tau likelihood of the same map and hand-off at fixed ``r`` has already factorized
+    ``S(r, tau_0) + N``, and an r likelihood at fixed ``tau`` ``S(r_0, tau) + N`` (each low-rank
+    form is exact at its fiducial value and at its dense nodes, the dense form everywhere), so the
+    diagnostic need not factorize it again.  ``likedir`` holds ``<param>_summary.json`` and
+    ``<param>_grid.csv``.  Returns None when the folder is for another separation (``sepdir``,
+    when given), hand-off or fixed value, was computed with a regularization, or the curve is not
+    exact at the point.
     """
     import json
 
     from fgbias.likelihood.cli import read_grid
 
+    if param not in ("r", "tau"):
+        raise ValueError(f"param must be 'r' or 'tau', got {param!r}")
+    fixed_name, fixed, point = ("r", r, tau) if param == "tau" else ("tau", tau, r)
     likedir = Path(likedir)
     try:
-        s = json.loads((likedir / "tau_summary.json").read_text())
+        s = json.loads((likedir / f"{param}_summary.json").read_text())
     except (OSError, ValueError):
         return None
     inputs = s.get("inputs", {})
@@ -81,23 +145,31 @@ def exact_chi2_from_tau_curve(likedir: Path, noise: str, r: float, tau: float,
         return None
     timing = s.get("timing", {})
     exact_at = [float(t) for t in timing.get("exact_at", [])]
-    if (s.get("noise") != noise or s.get("fixed", {}).get("r") is None or abs(float(s["fixed"]["r"]) - r) > 1e-12
-            or not (timing.get("method") == "dense" or any(abs(t - tau) < 1e-9 for t in exact_at))):
+    held = s.get("fixed", {}).get(fixed_name)
+    if (s.get("noise") != noise or held is None or abs(float(held) - fixed) > 1e-12
+            or not (timing.get("method") == "dense" or any(abs(t - point) < 1e-9 for t in exact_at))):
         return None
-    grid = read_grid(likedir / "tau_grid.csv")
-    at = np.flatnonzero(np.abs(grid["tau"] - tau) < 1e-9)
+    grid = read_grid(likedir / f"{param}_grid.csv")
+    at = np.flatnonzero(np.abs(grid[param] - point) < 1e-9)
     if "chi2_per_n" not in grid or at.size == 0:
         return None
     return float(grid["chi2_per_n"][at[0]])
 
 
+def exact_chi2_from_tau_curve(likedir: Path, noise: str, r: float, tau: float,
+                              sepdir: Path | None = None) -> float | None:
+    """:func:`exact_chi2_from_curve` of a tau likelihood folder."""
+    return exact_chi2_from_curve(likedir, "tau", noise, r, tau, sepdir)
+
+
 def diagnose(simdir: Path, sepdir: Path, noise: str, r: float, tau: float = 0.1,
-             tau_likedir: Path | None = None) -> dict:
+             tau_likedir: Path | None = None, r_likedir: Path | None = None) -> dict:
     """chi2/n under ``S(r, tau) + N`` and the binned standardized residuals (see the module docstring).
 
-    ``tau_likedir``: a tau likelihood folder of the same separation (:func:`exact_chi2_from_tau_curve`),
-    whose exact value at ``(r, tau)`` is used instead of a Cholesky of ``S + N`` of its own
-    (one n x n factorization per cell fewer in the study; equal to round-off).
+    ``tau_likedir``, ``r_likedir``: a tau likelihood folder (at fixed r) and an r likelihood folder
+    (at fixed tau) of the same separation and hand-off (:func:`exact_chi2_from_curve`); the first
+    that is exact at ``(r, tau)`` gives chi2 instead of a Cholesky of ``S + N`` of its own (one
+    n x n factorization per cell fewer in the study; equal to round-off).
     """
     from fgbias.io import nside_of_length, read_map
     from fgbias.likelihood.cli import _read_inputs
@@ -106,7 +178,10 @@ def diagnose(simdir: Path, sepdir: Path, noise: str, r: float, tau: float = 0.1,
 
     cmb, cov, mask, _ = _read_inputs(Path(sepdir), None, noise)
     truth = read_map(Path(simdir) / "truth" / "cmb.fits", to_unit=MAP_UNIT).maps
-    chi2 = None if tau_likedir is None else exact_chi2_from_tau_curve(Path(tau_likedir), noise, r, tau, sepdir)
+    chi2 = None
+    for param, likedir in (("tau", tau_likedir), ("r", r_likedir)):
+        if chi2 is None and likedir is not None:
+            chi2 = exact_chi2_from_curve(Path(likedir), param, noise, r, tau, sepdir)
     if chi2 is None:
         lik = PixelLikelihood(cmb, cov, mask)
         chi2 = float(np.ravel(lik.chi2(r=r, tau=tau))[0])
@@ -116,7 +191,10 @@ def diagnose(simdir: Path, sepdir: Path, noise: str, r: float, tau: float = 0.1,
     n = 2 * keep.size
     z = ((cmb - truth) / np.sqrt(cov.variance))[:, keep].ravel()
     snr = foreground_snr(Path(simdir))[:, keep].ravel()
+    resid = (cmb - truth)[:, keep]
     return {"noise": noise, "r_input": float(r), "tau": float(tau), "n": int(n), "chi2_per_n": chi2,
+            "rms_q_uK": float(np.sqrt(np.mean(resid[0] ** 2))), "rms_u_uK": float(np.sqrt(np.mean(resid[1] ** 2))),
+            "index": index_recovery(Path(simdir), Path(sepdir)),
             "chi2_per_n_expected_sd": float(np.sqrt(2.0 / n)), "z_mean": float(z.mean()),
             "z2_mean": float(np.mean(z**2)), "residual_ms_uK2": float(np.mean(((cmb - truth)[:, keep]) ** 2)),
             "noise_mean_var_uK2": float(cov.variance[:, keep].mean()), "z2_bins": residual_bins(z, snr)}

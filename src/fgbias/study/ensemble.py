@@ -36,6 +36,15 @@ For every (case, input r, hand-off) of a study with N realizations (``fgbias pap
     within 2 binomial SE), ``chi2_ok`` (mean chi2/n within its per-map scatter sqrt(2/n) of 1;
     ``chi2_per_n_se`` gives the ensemble's resolution beyond that), and ``residual_r_ok`` (the
     coherent residual's predicted ML shift below 0.2 sigma) where ``residual`` is given;
+``index``
+    the spectral parameters against the truth (:func:`fgbias.study.diagnostics.index_recovery`),
+    pooled over the realizations: units near a support bound (``near_bound`` of
+    ``n_units``), the (unit, parameter) pairs beyond 3 posterior sigma (``n_far3`` of ``n_z``,
+    against the chance rate :data:`FAR3_CHANCE` with the Poisson probability of at least that
+    many, ``far3_p``), the largest ``|z|``, the mean bias of each parameter with its standard
+    error, and the CMB residual rms per Stokes parameter (``rms_q_uK``, ``rms_u_uK``) with, for
+    a case whose baseline shares its sky, the paired difference from the baseline's
+    (``rms_*_minus_baseline``: negative where this fit leaves the smaller CMB error);
 ``residual``
     (the study's first hand-off, 3 or more realizations) the coherent residual of the (case,
     r_in): the ensemble mean of ``m - CMB``, its chi2 against ``N_bar / N`` (``chi2_per_dof``,
@@ -52,6 +61,8 @@ import numpy as np
 
 #: Nominal rate of spurious detections tolerated (issue 8) and the coverage tested.
 SPURIOUS_MAX = 0.05
+#: Two-sided probability of |z| > 3 for a Gaussian posterior.
+FAR3_CHANCE = 0.0027
 
 
 def _mean_se(v) -> tuple[float, float | None, float | None]:
@@ -121,6 +132,8 @@ def cell_statistics(r_in: float, summaries: list[dict], diagnostics: list[dict],
             checks["spurious_ok"] = bool(out["spurious_2sigma"] <= SPURIOUS_MAX + 2 * out["spurious_2sigma_se"])
         # "within its expected scatter": the per-map standard deviation sqrt(2/n)
         checks["chi2_ok"] = bool(abs(out["chi2_per_n"] - 1.0) < out["chi2_per_n_expected_sd"])
+    if all("index" in d for d in diagnostics):
+        out["index"] = index_statistics(diagnostics)
     if residual is not None:
         out["residual"] = dict(residual)
         # the shift a shared map error predicts, against the same 0.2 sigma as the ML bias
@@ -129,8 +142,33 @@ def cell_statistics(r_in: float, summaries: list[dict], diagnostics: list[dict],
     return out
 
 
-def ensemble_statistics(cfg, cells, results) -> list[dict]:
-    """One record per (case, input r, hand-off) of a study (see the module docstring)."""
+def index_statistics(diagnostics: list[dict]) -> dict:
+    """The ``index`` record of :func:`cell_statistics` from the per-realization diagnostics."""
+    from scipy.stats import poisson
+
+    idx = [d["index"] for d in diagnostics]
+    n_z, n_far3 = sum(i["n_z"] for i in idx), sum(i["n_far3"] for i in idx)
+    expected = FAR3_CHANCE * n_z
+    out = {"n_units": sum(i["n_units"] for i in idx),
+           "near_bound": sum(i["near_bound"] or 0 for i in idx) if all(i["near_bound"] is not None for i in idx) else None,
+           "n_z": n_z, "n_far3": n_far3, "far3_expected": expected,
+           "far3_p": float(poisson.sf(n_far3 - 1, expected)) if n_far3 > 0 and expected > 0 else 1.0,
+           "max_abs_z": max((i["max_abs_z"] for i in idx), default=0.0)}
+    out["bias"] = {}
+    for name in idx[0]["bias"]:
+        m, se, _ = _mean_se([i["bias"][name] for i in idx])
+        out["bias"][name] = {"mean": m, "se": se}
+    for key in ("rms_q_uK", "rms_u_uK"):
+        out[key], out[key + "_se"], _ = _mean_se([d[key] for d in diagnostics])
+    return out
+
+
+def ensemble_statistics(cfg, cells, results, baselines: dict[str, str | None] | None = None) -> list[dict]:
+    """One record per (case, input r, hand-off) of a study (see the module docstring).
+
+    ``baselines`` (each case id's baseline id) adds, for a case whose baseline is in the study
+    and shares its sky, the paired CMB-residual rms differences to its ``index`` record.
+    """
     from fgbias.study.stages import r_summary
 
     by = {(c.case, c.r, c.realization): c for c in cells}
@@ -144,8 +182,18 @@ def ensemble_statistics(cfg, cells, results) -> list[dict]:
                 diag = [results[c.diagnose_by[noise].key].summary for c in mine]
                 task = mine[0].residual
                 res = results[task.key].summary if task is not None and noise == cfg.noise[0] else None
-                out.append({"case": cid, "noise": noise, "handoff": mine[0].like_r_by[noise].params["noise"],
-                            **cell_statistics(float(r), summ, diag, res)})
+                rec = {"case": cid, "noise": noise, "handoff": mine[0].like_r_by[noise].params["noise"],
+                       **cell_statistics(float(r), summ, diag, res)}
+                base = (baselines or {}).get(cid)
+                if "index" in rec and base is not None and (base, r, 0) in by:
+                    theirs = [by[(base, r, k)] for k in range(cfg.realizations)]
+                    # paired only on the same sky: the same simulation task, realization by realization
+                    if all(a.simulate.key == b.simulate.key for a, b in zip(mine, theirs)):
+                        bd = [results[c.diagnose_by[noise].key].summary for c in theirs]
+                        for key in ("rms_q_uK", "rms_u_uK"):
+                            m, se, _ = _mean_se([a[key] - b[key] for a, b in zip(diag, bd)])
+                            rec["index"][key + "_minus_baseline"], rec["index"][key + "_minus_baseline_se"] = m, se
+                out.append(rec)
     return out
 
 
@@ -190,6 +238,30 @@ def ensemble_markdown(stats: list[dict]) -> str:
     for s in stats:
         cells = " | ".join(f"{_f(b['z2_mean'])} ({b['count_per_map']:.0f})" for b in s["z2_bins"])
         lines.append(f"| {s['case']} | {s['r_input']:g} | {_handoff(s)} | {s['z2_mean']:.3f} | {cells} |")
+    with_idx = [s for s in stats if s.get("index") and s["index"]["n_z"]]
+    if with_idx:
+        lines += ["", "Spectral indices against the truth, per separation unit, pooled over the realizations "
+                  "(fgbias.study.diagnostics.index_recovery): units whose index lies within one prior sigma of a "
+                  "support bound; (unit, parameter) pairs beyond 3 posterior sigma from the truth (a patch's truth is "
+                  "its pixels' mean), against the 0.27% of chance with the Poisson probability of at least that many; "
+                  "the mean index bias ± SE; the CMB residual rms (uK_CMB) ± SE and its paired difference from the "
+                  "baseline on the same sky:", "",
+                  "| case | r_in | N | near bound | > 3σ (expected; P) | max abs z | index bias ± SE | rms Q | rms U "
+                  "| rms Q − baseline | rms U − baseline |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+        seen = set()
+        for s in with_idx:
+            if (s["case"], s["r_input"]) in seen:
+                continue  # one row per separation: the indices do not depend on the hand-off
+            seen.add((s["case"], s["r_input"]))
+            q = s["index"]
+            nb = "—" if q["near_bound"] is None else f"{q['near_bound']} of {q['n_units']}"
+            bias = "; ".join(f"{k} {v['mean']:+.4f} ± {_f(v['se'], '{:.4f}')}" for k, v in q["bias"].items())
+            diff = [f"{q[k]:+.5f} ± {_f(q.get(k + '_se'), '{:.5f}')}" if k in q else "—"
+                    for k in ("rms_q_uK_minus_baseline", "rms_u_uK_minus_baseline")]
+            lines.append(f"| {s['case']} | {s['r_input']:g} | {s['realizations']} | {nb} "
+                         f"| {q['n_far3']}/{q['n_z']} ({q['far3_expected']:.1f}; {q['far3_p']:.2g}) | {q['max_abs_z']:.2f} "
+                         f"| {bias} | {q['rms_q_uK']:.4f} ± {_f(q['rms_q_uK_se'], '{:.4f}')} "
+                         f"| {q['rms_u_uK']:.4f} ± {_f(q['rms_u_uK_se'], '{:.4f}')} | {diff[0]} | {diff[1]} |")
     with_res = [s for s in stats if s.get("residual")]
     if with_res:
         lines += ["", "Coherent residual: the ensemble mean of m - CMB (the map error every realization shares), its "

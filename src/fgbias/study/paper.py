@@ -158,8 +158,10 @@ def observed_case(case: CaseConfig, instrument: tuple[str, ...] | None) -> CaseC
 
 def resolve_cases(ids, instrument: tuple[str, ...] | None = None) -> list[CaseConfig]:
     cases = [observed_case(get_case(i), instrument) for i in ids]
+    # a baseline is named by its id, which a case file states inside it (its path is not its id)
+    present = {c.id for c in cases}
     for c in cases:
-        if c.baseline is not None and c.baseline not in ids:
+        if c.baseline is not None and c.baseline not in present:
             raise ConfigError(f"case {c.id} needs its baseline case {c.baseline}, which is not in the study")
     return cases
 
@@ -278,13 +280,18 @@ def build_tasks(cfg: StudyConfig) -> tuple[list[Task], list[CellTasks]]:
                 diag = {}
                 for noise in cfg.noise:
                     # the tau likelihood of this hand-off at the input r has factorized S(r, tau) + N
-                    # already: the diagnostic takes its exact chi2 (diagnostics.exact_chi2_from_tau_curve)
-                    reuse = (lt.key,) if lt is not None and noise == cfg.noise[0] else ()
+                    # already, and so has its r likelihood at its fiducial r (0: the r = 0 cells):
+                    # the diagnostic takes the exact chi2 of either
+                    # (diagnostics.exact_chi2_from_curve) and factorizes only where neither is exact
+                    tau_dep = (lt.key,) if lt is not None and noise == cfg.noise[0] else ()
+                    curves = ["tau"] * len(tau_dep) + ["r"]
                     diag[noise] = Task(
                         name=f"diagnose/case={case.id}/r={r:g}/real={k}/noise={handoff[noise]}",
                         func="fgbias.study.stages:diagnose_task",
-                        params={"noise": handoff[noise], "r": r, "tau": cfg.tau},
-                        deps=(sims[r].key, seps[r].key, *reuse), code_deps=stages.DIAG_CODE)
+                        params={"noise": handoff[noise], "r": r, "tau": cfg.tau, "curves": curves,
+                                "r_label": stages.r_label(r)},
+                        deps=(sims[r].key, seps[r].key, *tau_dep, like_r[group][noise].key),
+                        code_deps=stages.DIAG_CODE)
                 add(sims[r], seps[r], *like_r[group].values(), lt, *diag.values())
                 cells[(k, r, case.id)] = CellTasks(case.id, r, k, sims[r], seps[r], like_r[group][cfg.noise[0]], lt,
                                                    like_r[group], diag, stages.r_label(r))
@@ -628,7 +635,7 @@ def _run_locked(out, cfg, tasks, cells, executor, workers, scheduler, progress, 
     atomic_write_json(out / "table.json", rows)
     atomic_write_text(out / "table.md", table_markdown(rows))
     atomic_write_text(out / "table.csv", table_csv(rows))
-    ens = ensemble_statistics(cfg, cells, results)
+    ens = ensemble_statistics(cfg, cells, results, {row["case"]: row["baseline"] for row in rows})
     atomic_write_json(out / "ensemble.json", ens)
     atomic_write_text(out / "ensemble.md", ensemble_markdown(ens))
     if cfg.realizations >= 2:

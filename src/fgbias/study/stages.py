@@ -168,17 +168,25 @@ def likelihood_task(params: dict, inputs: dict[str, Path], workdir: Path) -> dic
 def diagnose_task(params: dict, inputs: dict[str, Path], workdir: Path) -> dict:
     """How well a hand-off's covariance describes the map's actual error (needs the truth).
 
-    Params ``noise`` (the hand-off), ``r`` (the input r) and ``tau``; inputs the simulation
-    and the separation folders, in that order, and optionally the tau likelihood of the same
-    separation and hand-off at fixed r (its exact chi2 at ``tau`` is used instead of a
-    factorization of its own).  See :func:`fgbias.study.diagnostics.diagnose`.
+    Params ``noise`` (the hand-off), ``r`` (the input r), ``tau`` and, where likelihood tasks of
+    the same separation and hand-off follow the two first inputs, ``curves``: what each is, in
+    order, ``"tau"`` (a tau likelihood at fixed r) or ``"r"`` (an r likelihood task at fixed
+    ``tau``, whose curve of this map is the folder ``r_label``).  Inputs the simulation and the
+    separation folders, in that order, then those likelihood tasks: their exact chi2 at
+    ``(r, tau)`` is used instead of a factorization of its own where the curve is exact there.
+    See :func:`fgbias.study.diagnostics.diagnose`.
     """
+    from fgbias.errors import FgbiasError
     from fgbias.study.diagnostics import diagnose
 
     sim, sep, *rest = (Path(p) for p in inputs.values())
-    tau_dir = rest[0] / "likelihood" if rest else None
+    kinds = list(params.get("curves", ["tau"] * len(rest)))
+    if len(kinds) != len(rest) or not set(kinds) <= {"r", "tau"}:
+        raise FgbiasError(f"diagnose_task: curves {kinds} do not describe its {len(rest)} likelihood inputs")
+    dirs = {kind: folder / "likelihood" for kind, folder in zip(kinds, rest)}
+    r_dir = dirs["r"] / params["r_label"] if "r" in dirs else None
     return diagnose(sim / "sim", sep / "separation", params["noise"], r=params["r"], tau=params.get("tau", 0.1),
-                    tau_likedir=tau_dir)
+                    tau_likedir=dirs.get("tau"), r_likedir=r_dir)
 
 
 def residual_task(params: dict, inputs: dict[str, Path], workdir: Path) -> dict:
