@@ -27,6 +27,13 @@ For one simulated sky, its separation and one hand-off (:mod:`fgbias.separation.
     over the unmasked pixels (``rms_q_uK``, ``rms_u_uK``).  What ``scripts/patch_ensemble.py``
     measured (issue 23, item 2).
 
+``fit``
+    the separation's goodness of fit and evidence, what an analyst without the truth sees
+    (:func:`fit_summary`): the total posterior-mean chi^2 over all units with its expectation
+    ``U n_data`` and p-value, the total log evidence of the exact sampler, and the amplitude
+    components (two fits' evidences compare only with the same amplitudes: each is normalized
+    per unit of its amplitudes, fgbias.separation.exact).
+
 Uses the truth, so it is a diagnostic of the method, never a method.
 """
 
@@ -65,6 +72,32 @@ def residual_bins(z: np.ndarray, snr: np.ndarray, edges=SNR_EDGES) -> list[dict]
         out.append({"snr_lo": float(lo), "snr_hi": float(hi), "count": k,
                     "z_mean": float(z[sel].mean()) if k else None, "z2_mean": float((z[sel] ** 2).mean()) if k else None})
     return out
+
+
+def fit_summary(sepdir: Path) -> dict:
+    """Goodness of fit and evidence of one separation, from its ``separation.json``.
+
+    Returns ``chi2_total`` (the sum over units of the posterior-mean chi^2), ``n_data`` (its
+    expectation for a model that matches: one per datum, ``U n_data_per_unit``; the few fitted
+    indices per unit are counted in the posterior mean), ``chi2_p`` (the upper tail of a chi^2
+    distribution of ``n_data`` degrees of freedom), ``chi2_excess_sigma`` ((chi2 - n) /
+    sqrt(2 n)), ``log_evidence`` (natural log, summed over units; None where the sampler gives
+    none), ``amplitudes`` (component -> unit), ``amplitude_prior`` (two evidences compare only
+    under the same amplitude prior and amplitudes: each is per unit of its amplitudes) and
+    ``free_parameters``.
+    """
+    import json
+
+    from scipy.stats import chi2 as chi2_dist
+
+    s = json.loads((Path(sepdir) / "separation.json").read_text())
+    total, n = float(s["chi2"]["total"]), int(s["chi2"]["n_data_total"])
+    lnz = s.get("log_evidence", {}).get("total")
+    return {"chi2_total": total, "n_data": n, "chi2_p": float(chi2_dist.sf(total, n)),
+            "chi2_excess_sigma": (total - n) / float(np.sqrt(2.0 * n)),
+            "log_evidence": None if lnz is None or not np.isfinite(lnz) else float(lnz),
+            "amplitudes": dict(s["model"].get("amplitudes", {})), "amplitude_prior": s["model"].get("amplitude_prior"),
+            "free_parameters": list(s["model"].get("free_parameters", []))}
 
 
 #: The parameter prefixes of the simulator's truth files (``beta_synchrotron``, ...; the
@@ -194,7 +227,7 @@ def diagnose(simdir: Path, sepdir: Path, noise: str, r: float, tau: float = 0.1,
     resid = (cmb - truth)[:, keep]
     return {"noise": noise, "r_input": float(r), "tau": float(tau), "n": int(n), "chi2_per_n": chi2,
             "rms_q_uK": float(np.sqrt(np.mean(resid[0] ** 2))), "rms_u_uK": float(np.sqrt(np.mean(resid[1] ** 2))),
-            "index": index_recovery(Path(simdir), Path(sepdir)),
+            "index": index_recovery(Path(simdir), Path(sepdir)), "fit": fit_summary(Path(sepdir)),
             "chi2_per_n_expected_sd": float(np.sqrt(2.0 / n)), "z_mean": float(z.mean()),
             "z2_mean": float(np.mean(z**2)), "residual_ms_uK2": float(np.mean(((cmb - truth)[:, keep]) ** 2)),
             "noise_mean_var_uK2": float(cov.variance[:, keep].mean()), "z2_bins": residual_bins(z, snr)}

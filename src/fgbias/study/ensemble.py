@@ -360,6 +360,141 @@ def paired_markdown(records: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+# --------------------------------------------------------------------------- model comparison
+
+#: An analyst flags a fit whose total chi^2 has a p-value below this (for its n data).
+CHI2_P_FLAG = 0.01
+#: ln Z_Y - ln Z_X above this is a decisive preference for Y (Kass & Raftery 1995: 2 ln B > 10,
+#: "very strong"); the adaptive choice takes Y where the evidence says so.
+EVIDENCE_DECISIVE = 5.0
+
+
+def comparison_pairs(cfg, cases: dict) -> list[tuple[str, str, str]]:
+    """The (X, Y, why) pairs of the model-comparison output: every case against its baseline
+    where the two share the sky (same simulation: the baseline is the matched fit of that sky),
+    then the study's ``compare`` pairs ``X:Y`` (Y another model of X's sky, e.g. X with the
+    curvature fitted).  ``cases``: id -> CaseConfig."""
+    out = []
+    for cid, case in cases.items():
+        base = case.baseline
+        if base in cases and cases[base].simulation == case.simulation:
+            out.append((cid, base, "baseline"))
+    for pair in cfg.compare:
+        x, y = pair.split(":")
+        if (x, y) not in {(a, b) for a, b, _ in out}:
+            out.append((x, y, "compare"))
+    return out
+
+
+def comparison_statistics(cfg, cells, results, baselines: dict[str, str | None],
+                          pairs: list[tuple[str, str, str]]) -> list[dict]:
+    """Would a goodness-of-fit check have caught a mismatch?  One record per input r and pair.
+
+    For X (the fit under test) and Y (another model of the same sky, the matched one for a
+    baseline pair), per realization, from their separations (:func:`fgbias.study.diagnostics.fit_summary`):
+
+    * ``delta_chi2 = chi2_X - chi2_Y`` (total posterior-mean chi^2), mean ± SE over the
+      realizations, also in units of the chi^2's own scatter ``sqrt(2 n)`` (``delta_chi2_sigma``)
+      with its one-sided normal p-value: how far the mismatch moves the statistic an analyst
+      compares with its expectation;
+    * the analyst's own check on X alone: the p-value of ``chi2_X`` for ``n`` data (median over
+      realizations) and the fraction flagged, ``p < CHI2_P_FLAG``; beside it Y's excess in sigma,
+      which says whether the expectation ``n`` holds for a matched fit;
+    * ``delta_ln_z = ln Z_Y - ln Z_X`` (the exact sampler's evidences; None where the two
+      models' amplitudes or amplitude priors differ, since each evidence is per unit of its own
+      amplitudes) and the
+      fraction decisive for Y (``> EVIDENCE_DECISIVE``);
+    * the r bias of X and of Y in their own sigma, against X's baseline on the same realization
+      (the table's definition), and that of the *adaptive* choice, Y where the evidence is
+      decisive for it and X otherwise.
+    """
+    from scipy.stats import norm
+
+    from fgbias.study.stages import r_summary
+
+    by = {(c.case, c.r, c.realization): c for c in cells}
+    noise = cfg.noise[0]
+    records = []
+    for r in cfg.r_inputs:
+        for x, y, why in pairs:
+            fx = [results[by[(x, r, k)].diagnose_by[noise].key].summary["fit"] for k in range(cfg.realizations)]
+            fy = [results[by[(y, r, k)].diagnose_by[noise].key].summary["fit"] for k in range(cfg.realizations)]
+            n = fx[0]["n_data"]
+            d = np.array([a["chi2_total"] - b["chi2_total"] for a, b in zip(fx, fy)])
+            rec: dict = {"r_input": float(r), "x": x, "y": y, "kind": why, "noise": noise,
+                         "realizations": cfg.realizations, "n_data": n}
+            rec["delta_chi2"], rec["delta_chi2_se"], rec["delta_chi2_scatter"] = _mean_se(d)
+            rec["delta_chi2_sigma"] = rec["delta_chi2"] / math.sqrt(2.0 * n)
+            rec["delta_chi2_p"] = float(norm.sf(rec["delta_chi2_sigma"]))
+            px = np.array([a["chi2_p"] for a in fx])
+            rec["chi2_p_x_median"] = float(np.median(px))
+            rec["flagged_by_chi2"] = float(np.mean(px < CHI2_P_FLAG))
+            rec["chi2_excess_sigma_x"] = float(np.mean([a["chi2_excess_sigma"] for a in fx]))
+            rec["chi2_excess_sigma_y"] = float(np.mean([b["chi2_excess_sigma"] for b in fy]))
+            same_amps = all(a["amplitudes"] == b["amplitudes"] and a.get("amplitude_prior") == b.get("amplitude_prior")
+                            for a, b in zip(fx, fy))
+            have = all(a["log_evidence"] is not None and b["log_evidence"] is not None for a, b in zip(fx, fy))
+            dz = np.array([b["log_evidence"] - a["log_evidence"] for a, b in zip(fx, fy)]) if same_amps and have else None
+            if dz is None:
+                rec["delta_ln_z"] = rec["delta_ln_z_se"] = rec["decisive_for_y"] = None
+                rec["delta_ln_z_note"] = ("the two models have different amplitudes or amplitude priors" if not same_amps
+                                          else "an evidence is missing (more than 3 free parameters per unit)")
+            else:
+                rec["delta_ln_z"], rec["delta_ln_z_se"], _ = _mean_se(dz)
+                rec["decisive_for_y"] = float(np.mean(dz > EVIDENCE_DECISIVE))
+            base = baselines.get(x)
+            if base is not None:
+                def bias(cid: str) -> np.ndarray:
+                    return np.array([(r_summary(results, by[(cid, r, k)])["mean"]
+                                      - r_summary(results, by[(base, r, k)])["mean"])
+                                     / r_summary(results, by[(cid, r, k)])["sigma"] for k in range(cfg.realizations)])
+
+                bx, bw = bias(x), bias(y)
+                for key, v in (("bias_x", bx), ("bias_y", bw)):
+                    rec[key], rec[key + "_se"], _ = _mean_se(v)
+                if dz is not None:
+                    rec["bias_adaptive"], rec["bias_adaptive_se"], _ = _mean_se(np.where(dz > EVIDENCE_DECISIVE, bw, bx))
+            rec["verdict"] = comparison_verdict(rec)
+            records.append(rec)
+    return records
+
+
+def comparison_verdict(rec: dict) -> str:
+    """One sentence: would a goodness-of-fit check, or the evidence, have caught X?"""
+    n = rec["realizations"]
+    chi = round(rec["flagged_by_chi2"] * n)
+    parts = [f"chi2 flags {rec['x']} in {chi} of {n} realizations (p < {CHI2_P_FLAG:g})"]
+    if rec.get("delta_ln_z") is not None:
+        dec = round(rec["decisive_for_y"] * n)
+        parts.append(f"the evidence prefers {rec['y']} decisively in {dec} of {n} (ln B > {EVIDENCE_DECISIVE:g})")
+    caught = chi > n / 2 or (rec.get("decisive_for_y") or 0.0) > 0.5
+    return ("caught: " if caught else "not caught: ") + "; ".join(parts)
+
+
+def comparison_markdown(records: list[dict]) -> str:
+    """The model comparison as a Markdown table."""
+    lines = [f"Model comparison on the same sky (the study's first hand-off for r): X the fit under test, Y another model "
+             f"of its sky (its baseline where they share the simulation: the matched fit). Δχ² = χ²_X − χ²_Y of the "
+             f"separations (total posterior-mean χ², n data), mean ± SE over the realizations and in units of the χ²'s "
+             f"own scatter √(2n) with its p-value; the p-value of χ²_X alone (median; flagged: p < {CHI2_P_FLAG:g}); "
+             f"ΔlnZ = ln Z_Y − ln Z_X (exact sampler; decisive: > {EVIDENCE_DECISIVE:g}); r bias in σ against X's "
+             f"baseline, for X, Y and the adaptive choice (Y where the evidence is decisive).", "",
+             "| r_in | X | Y | N | Δχ² ± SE | Δχ²/√(2n) (p) | p(χ²_X) | flagged | Y excess (σ) | ΔlnZ ± SE | decisive "
+             "| bias X (σ) | bias Y (σ) | bias adaptive (σ) | verdict |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for q in records:
+        dz = "—" if q["delta_ln_z"] is None else f"{q['delta_ln_z']:+.1f} ± {_f(q['delta_ln_z_se'], '{:.1f}')}"
+        dec = "—" if q["decisive_for_y"] is None else f"{q['decisive_for_y']:.2f}"
+        b = [("—" if q.get(k) is None else f"{q[k]:+.2f} ± {_f(q.get(k + '_se'), '{:.2f}')}")
+             for k in ("bias_x", "bias_y", "bias_adaptive")]
+        lines.append(f"| {q['r_input']:g} | {q['x']} | {q['y']} | {q['realizations']} "
+                     f"| {q['delta_chi2']:+.1f} ± {_f(q['delta_chi2_se'], '{:.1f}')} "
+                     f"| {q['delta_chi2_sigma']:+.2f} ({q['delta_chi2_p']:.2g}) | {q['chi2_p_x_median']:.2g} "
+                     f"| {q['flagged_by_chi2']:.2f} | {q['chi2_excess_sigma_y']:+.2f} | {dz} | {dec} "
+                     f"| {b[0]} | {b[1]} | {b[2]} | {q['verdict']} |")
+    return "\n".join(lines) + "\n"
+
+
 # --------------------------------------------------------------------------- Table 2 with realization errors
 
 

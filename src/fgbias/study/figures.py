@@ -11,7 +11,13 @@
 * ``frequency_rms.png`` (Fig. 3) and ``frequency_rms_ff_sd.png`` (Fig. 7): rms over the
   unmasked sky of each foreground component against frequency, in uK_RJ, with the rms of the
   CMB E-mode (tau = 0.1) and B-mode (r = 0.1) signals; the paper's rms range, widened where a
-  curve (down to 1e-3 of its peak) leaves it (:func:`log_axis_range`).
+  curve (down to 1e-3 of its peak) leaves it (:func:`log_axis_range`);
+* ``model_comparison.png`` (issue 22): detectability against bias, one point per compared pair
+  and input r (:func:`fgbias.study.ensemble.comparison_statistics`): the r bias of the fit under
+  test in its sigma against how far its chi^2 moved in units of the chi^2's own scatter (left)
+  and against the evidence for the other model (right, where the two compare), realization
+  mean +- SE, with the adaptive choice's bias as an open marker; the thresholds an analyst would
+  act on are drawn (chi^2 p = 0.01 on one map, ln B = 5).
 """
 
 from __future__ import annotations
@@ -329,11 +335,64 @@ def _frequency_figures(fig_dir, cfg) -> list[str]:
     return ["frequency_rms.png", "frequency_rms_ff_sd.png"]
 
 
-def make_figures(out: Path, cfg, cells, results) -> list[str]:
+def make_figures(out: Path, cfg, cells, results, comparison: list[dict] | None = None) -> list[str]:
     """Write every figure into ``out/figures`` and return their file names."""
     fig_dir = Path(out) / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     made = _r_figures(fig_dir, cells, results, cfg)
     made += _beta_maps(fig_dir, cells, results, cfg)
     made += _frequency_figures(fig_dir, cfg)
+    if comparison:
+        made += _comparison_figure(fig_dir, comparison)
     return made
+
+
+def _comparison_figure(fig_dir: Path, records: list[dict]) -> list[str]:
+    """``model_comparison.png``: detectability (x) against the r bias in sigma (y)."""
+    from scipy.stats import norm
+
+    from fgbias.study.ensemble import CHI2_P_FLAG, EVIDENCE_DECISIVE
+
+    rec = [q for q in records if q.get("bias_x") is not None]
+    if not rec:
+        return []
+    fig, axes = plt.subplots(1, 2, figsize=(10.5, 4.2))
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    r_ins = sorted({q["r_input"] for q in rec})
+    for ax, key, label in ((axes[0], "delta_chi2_sigma", r"$\Delta\chi^2 / \sqrt{2n}$  (X − Y)"),
+                           (axes[1], "delta_ln_z", r"$\Delta\ln Z = \ln Z_Y - \ln Z_X$")):
+        xs = []
+        for q in rec:
+            if q.get(key) is None:
+                continue
+            c = colors[r_ins.index(q["r_input"]) % len(colors)]
+            se = q.get(key + "_se") if key == "delta_ln_z" else (
+                None if q.get("delta_chi2_se") is None else q["delta_chi2_se"] / math.sqrt(2.0 * q["n_data"]))
+            ax.errorbar(q[key], q["bias_x"], xerr=se, yerr=q.get("bias_x_se"), fmt="o", color=c, ms=5, capsize=2)
+            if q.get("bias_adaptive") is not None and key == "delta_ln_z":
+                ax.plot(q[key], q["bias_adaptive"], "o", mfc="none", color=c, ms=9)
+            ax.annotate(f"{q['x']}:{q['y']}", (q[key], q["bias_x"]), fontsize=7, xytext=(4, 3),
+                        textcoords="offset points")
+            xs.append(q[key])
+        if not xs:
+            ax.set_visible(False)
+            continue
+        # the threshold an analyst acts on: one map's chi2 at p = 0.01, or ln B = 5
+        thr = float(norm.isf(CHI2_P_FLAG)) if key == "delta_chi2_sigma" else EVIDENCE_DECISIVE
+        ax.axvline(thr, color="k", ls=":", lw=1)
+        ax.axhline(0.0, color="0.6", lw=0.8)
+        if max(abs(v) for v in xs) > 30:
+            ax.set_xscale("symlog", linthresh=max(thr, 1.0))
+        ax.margins(x=0.12, y=0.12)  # every marker and error bar inside the panel (issue 23, item 5)
+        ax.set_xlabel(label)
+        ax.set_ylabel("r bias of X (σ)")
+    handles = [plt.Line2D([], [], marker="o", ls="", color=colors[i % len(colors)], label=f"r_in = {r:g}")
+               for i, r in enumerate(r_ins)]
+    handles.append(plt.Line2D([], [], marker="o", ls="", mfc="none", color="k", ms=9,
+                              label="adaptive: Y where ln B > 5"))
+    axes[0].legend(handles=handles, fontsize=7, loc="best")
+    fig.suptitle("Would a goodness-of-fit check have caught it? (realization mean ± SE)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(fig_dir / "model_comparison.png", dpi=110)
+    plt.close(fig)
+    return ["model_comparison.png"]

@@ -18,7 +18,12 @@ Definitions (the paper's, section 4 and Table 2):
   its standard error, which separates the bias of the mismatch from realization scatter (the
   paper used one realization); ``ensemble.json`` / ``ensemble.md`` give, per case, input r and
   hand-off, the ensemble mean of r with its standard error, the scatter, the coverage, the map's
-  chi2/n and its residuals by foreground S/N (:mod:`fgbias.study.ensemble`);
+  chi2/n and its residuals by foreground S/N, and the spectral indices against the truth
+  (:mod:`fgbias.study.ensemble`);
+* ``comparison.json`` / ``comparison.md`` / ``figures/model_comparison.png``: would a
+  goodness-of-fit check have caught a mismatch?  The chi2 and evidence of each case against its
+  baseline where the two share the sky, and of the ``compare`` pairs, beside the r bias
+  (:func:`fgbias.study.ensemble.comparison_statistics`);
 * ``--noise A,B``: the hand-offs (:mod:`fgbias.separation.handoff`) computed side by side on the
   same maps; the first one (default ``auto``: ``response_sim`` for the cases with indices on
   patches, ``response`` for the others) gives the table's main columns, the tau
@@ -89,6 +94,11 @@ class StudyConfig:
     #: (fgbias.study.ensemble.paired_statistics), and for some X the bias at which Y is predicted
     pairs: tuple[str, ...] = ()
     pairs_given: tuple[tuple[str, float], ...] = ()
+    #: outputs only (not in the fingerprint): pairs "X:Y" of two models of one sky (X the fit
+    #: under test, Y e.g. X with the curvature fitted) whose goodness of fit and evidence are
+    #: compared in comparison.json / comparison.md (fgbias.study.ensemble.comparison_statistics),
+    #: beside every case against its baseline where the two share the sky
+    compare: tuple[str, ...] = ()
     #: outputs only (not in the fingerprint): with RESIDUAL_MIN_REALIZATIONS or more
     #: realizations, the coherent residual of every (case, r) -- the ensemble mean of m - CMB,
     #: its chi2 and the ML r shift it predicts (fgbias.likelihood.residual) -- in ensemble.json/md
@@ -106,6 +116,7 @@ class StudyConfig:
         for name in self.noise:
             check_handoff_name(name)
         object.__setattr__(self, "pairs", tuple(self.pairs))
+        object.__setattr__(self, "compare", tuple(self.compare))
         object.__setattr__(self, "pairs_given", tuple((str(k), float(v)) for k, v in
                                                       (self.pairs_given.items() if isinstance(self.pairs_given, dict)
                                                        else self.pairs_given)))
@@ -579,6 +590,16 @@ def validate_config(cfg: StudyConfig) -> None:
                 raise ConfigError(f"pair {pair}: case {cid} is not in the study")
             if cases[cid].baseline is None:
                 raise ConfigError(f"pair {pair}: case {cid} is a baseline (it has no bias to pair)")
+    for pair in cfg.compare:
+        parts = pair.split(":") if isinstance(pair, str) else []
+        if len(parts) != 2 or not all(parts) or parts[0] == parts[1]:
+            raise ConfigError(f"a compare pair must read X:Y (two cases on one sky), got {pair!r}")
+        for cid in parts:
+            if cid not in cases:
+                raise ConfigError(f"compare {pair}: case {cid} is not in the study")
+        if cases[parts[0]].simulation != cases[parts[1]].simulation:
+            raise ConfigError(f"compare {pair}: cases {parts[0]} and {parts[1]} simulate different skies (a model "
+                              f"comparison needs the same data)")
     firsts = {p.split(":")[0] for p in cfg.pairs}
     for key, value in cfg.pairs_given:
         if key not in firsts:
@@ -650,9 +671,18 @@ def _run_locked(out, cfg, tasks, cells, executor, workers, scheduler, progress, 
         paired = paired_statistics(cfg, cells, results, baselines)
         atomic_write_json(out / "paired.json", paired)
         atomic_write_text(out / "paired.md", paired_markdown(paired))
+    from fgbias.study.ensemble import comparison_markdown, comparison_pairs, comparison_statistics
+
+    compared = comparison_pairs(cfg, {c.id: c for c in resolve_cases(cfg.cases, cfg.instrument)})
+    comparison = []
+    if compared:
+        comparison = comparison_statistics(cfg, cells, results, {row["case"]: row["baseline"] for row in rows},
+                                           compared)
+        atomic_write_json(out / "comparison.json", comparison)
+        atomic_write_text(out / "comparison.md", comparison_markdown(comparison))
     link_case_folders(out, cells, results)
     t1 = time.perf_counter()
-    figures = make_figures(out, cfg, cells, results)
+    figures = make_figures(out, cfg, cells, results, comparison)
     t_fig = time.perf_counter() - t1
     stages = stage_timings(tasks, results)
     timings = {"tasks_wall_s": t_tasks, "figures_wall_s": t_fig, "stages": stages,

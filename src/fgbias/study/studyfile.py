@@ -55,6 +55,11 @@ given here, which is :class:`StudyConfig`'s own, so ``load_study("paper") == Stu
                                 # paired.json and paired.md; default []
     pairs_given = {F = 2.1}     # for an X of a pair: the bias of X (sigma) at which the twin's is
                                 # predicted by the ensemble's regression; default {}
+    compare = ["C:Cc"]          # two models of one sky, X the fit under test: Delta chi2, Delta
+                                # ln Z and the r bias of X, Y and the evidence's choice
+                                # (fgbias.study.ensemble.comparison_statistics) in comparison.json
+                                # and comparison.md, beside every case against its baseline where
+                                # the two share the sky (always written); default []
     residual = true             # with >= 3 realizations: each (case, r)'s coherent residual, the
                                 # ensemble mean of m - CMB, its chi2 and the ML r shift it predicts
                                 # (fgbias.likelihood.residual) in ensemble.json / .md; default true

@@ -64,6 +64,10 @@ KEYS: tuple[Key, ...] = (
     Key("outputs", "pairs", "pairs", "list[str]", "pairs X:Y of a case and its mitigated twin on the same maps: "
                                                   "paired bias statistics in paired.json / paired.md (not in the "
                                                   "fingerprint)"),
+    Key("outputs", "compare", "compare", "list[str]", "pairs X:Y of two models of one sky (e.g. a case and the "
+                                                      "same with the curvature fitted): chi2 and evidence compared "
+                                                      "in comparison.json / comparison.md, beside every case against "
+                                                      "its baseline on the same sky (not in the fingerprint)"),
     Key("outputs", "residual", "residual", "bool", "with >= 3 realizations, the coherent residual of each (case, r): "
                                                    "the ensemble mean of m - CMB, its chi2 and the ML r shift it "
                                                    "predicts, in ensemble.json / ensemble.md (not in the fingerprint)"),
