@@ -85,7 +85,12 @@ def test_quick_end_to_end(quick_run):
     for name in ("table.md", "table.csv", "report.html", "provenance.json"):
         assert (out / name).is_file()
     figs = sorted(p.name for p in (out / "figures").glob("*.png"))
-    assert len(figs) == 7, figs
+    # the paper's Figs. 1-7 (the four r groups, beta_s maps, two frequency figures) and the model
+    # comparison of the cases that share their baseline's sky (not F3: its extra channels are other data)
+    assert len(figs) == 8 and "model_comparison.png" in figs, figs
+    cmp = json.loads((out / "comparison.json").read_text())
+    assert {(q["x"], q["y"]) for q in cmp} == {("F", "2"), ("G", "2"), ("F2", "2"), ("G2", "2"),
+                                               ("F4", "2"), ("H", "1"), ("I", "1"), ("H4", "1")}
     html = (out / "report.html").read_text()
     assert html.count("data:image/png;base64,") == len(figs)
     # each case's intermediate products in its own folder

@@ -107,11 +107,13 @@ def cell_statistics(r_in: float, summaries: list[dict], diagnostics: list[dict],
         # such as LiteBIRD's delta r < 0.001
         out["r_upper95"], out["r_upper95_se"], out["r_upper95_scatter"] = _mean_se(
             [s["upper95"] for s in summaries])
-    out["chi2_per_n"], out["chi2_per_n_se"], out["chi2_per_n_scatter"] = _mean_se([d["chi2_per_n"] for d in diagnostics])
-    out["chi2_per_n_expected_sd"] = diagnostics[0]["chi2_per_n_expected_sd"]
-    out["z2_mean"] = float(np.mean([d["z2_mean"] for d in diagnostics]))
     bins = []
-    for j, b in enumerate(diagnostics[0]["z2_bins"]):
+    if diagnostics:  # none for the joint posterior: it has no hand-off covariance to calibrate
+        out["chi2_per_n"], out["chi2_per_n_se"], out["chi2_per_n_scatter"] = _mean_se(
+            [d["chi2_per_n"] for d in diagnostics])
+        out["chi2_per_n_expected_sd"] = diagnostics[0]["chi2_per_n_expected_sd"]
+        out["z2_mean"] = float(np.mean([d["z2_mean"] for d in diagnostics]))
+    for j, b in enumerate(diagnostics[0]["z2_bins"] if diagnostics else []):
         vals = [d["z2_bins"][j]["z2_mean"] for d in diagnostics if d["z2_bins"][j]["z2_mean"] is not None]
         zs = [d["z2_bins"][j]["z_mean"] for d in diagnostics if d["z2_bins"][j]["z_mean"] is not None]
         bins.append({"snr_lo": b["snr_lo"], "snr_hi": b["snr_hi"],
@@ -131,8 +133,9 @@ def cell_statistics(r_in: float, summaries: list[dict], diagnostics: list[dict],
         else:
             checks["spurious_ok"] = bool(out["spurious_2sigma"] <= SPURIOUS_MAX + 2 * out["spurious_2sigma_se"])
         # "within its expected scatter": the per-map standard deviation sqrt(2/n)
-        checks["chi2_ok"] = bool(abs(out["chi2_per_n"] - 1.0) < out["chi2_per_n_expected_sd"])
-    if all("index" in d for d in diagnostics):
+        if diagnostics:
+            checks["chi2_ok"] = bool(abs(out["chi2_per_n"] - 1.0) < out["chi2_per_n_expected_sd"])
+    if diagnostics and all("index" in d for d in diagnostics):
         out["index"] = index_statistics(diagnostics)
     if residual is not None:
         out["residual"] = dict(residual)
@@ -194,6 +197,23 @@ def ensemble_statistics(cfg, cells, results, baselines: dict[str, str | None] | 
                             m, se, _ = _mean_se([a[key] - b[key] for a, b in zip(diag, bd)])
                             rec["index"][key + "_minus_baseline"], rec["index"][key + "_minus_baseline_se"] = m, se
                 out.append(rec)
+            if cfg.joint:
+                # the joint posterior beside the hand-offs, on the same skies (its own separation)
+                summ = [r_summary(results, c, "joint") for c in mine]
+                d = [x["diagnostics"] for x in summ]
+                rec = {"case": cid, "noise": "joint", "handoff": "joint", **cell_statistics(float(r), summ, [])}
+                rec["chain"] = {"ess_median": float(np.median([x["ess"] for x in d])),
+                                "rhat_max": float(np.max([x["rhat"] for x in d])),
+                                "mc_se_over_sigma_median": float(np.median([x["mc_se_mean"] / q["sigma"]
+                                                                            for x, q in zip(d, summ)])),
+                                "all_contained": bool(all(x["contained"] for x in d))}
+                base = (baselines or {}).get(cid)
+                if base is not None and (base, r, 0) in by:
+                    # the table's bias, with the joint posterior of both: (mean - mean_baseline) / sigma
+                    theirs = [r_summary(results, by[(base, r, k)], "joint") for k in range(cfg.realizations)]
+                    b = [(q["mean"] - t["mean"]) / q["sigma"] for q, t in zip(summ, theirs)]
+                    rec["bias_vs_baseline"], rec["bias_vs_baseline_se"], _ = _mean_se(b)
+                out.append(rec)
     return out
 
 
@@ -228,14 +248,31 @@ def ensemble_markdown(stats: list[dict]) -> str:
             f"| {rf.format(s['r_mean'])} ± {_f(s['r_mean_se'], rf)} | {_f(s['r_scatter'], rf)} | {rf.format(s['sigma_mean'])} "
             f"| {s['bias_in_sigma']:+.2f} | {rf.format(s['r_ml'])} ± {_f(s['r_ml_se'], rf)} "
             f"| {_f(s.get('coverage68'), '{:.2f}')} | {_f(s.get('coverage95'), '{:.2f}')} | {s['lr_coverage68']:.2f} "
-            f"| {_f(s.get('spurious_2sigma'), '{:.2f}')} | {_f(s.get('r_upper95'), rf)} | {s['chi2_per_n']:.4f} ± {_f(s['chi2_per_n_se'], '{:.4f}')} "
+            f"| {_f(s.get('spurious_2sigma'), '{:.2f}')} | {_f(s.get('r_upper95'), rf)} "
+            f"| {_f(s.get('chi2_per_n'), '{:.4f}')} ± {_f(s.get('chi2_per_n_se'), '{:.4f}')} "
             f"| {checks} |")
-    edges = stats[0]["z2_bins"] if stats else []
+    with_chain = [s for s in stats if s.get("chain")]
+    if with_chain:
+        lines += ["", "The joint posterior's chains (Gibbs over indices, CMB map and r; fgbias.likelihood.joint): "
+                  "effective sample size of the conditional mean of r (median over realizations), largest R-hat, "
+                  "Monte-Carlo error of the mean over sigma (median):", "",
+                  "| case | r_in | N | ESS | R-hat max | MC error / σ | contained | bias against the baseline's joint (σ) |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for s in with_chain:
+            c = s["chain"]
+            b = ("—" if s.get("bias_vs_baseline") is None else
+                 f"{s['bias_vs_baseline']:+.2f} ± {_f(s.get('bias_vs_baseline_se'), '{:.2f}')}")
+            lines.append(f"| {s['case']} | {s['r_input']:g} | {s['realizations']} | {c['ess_median']:.0f} "
+                         f"| {c['rhat_max']:.3f} | {c['mc_se_over_sigma_median']:.3f} | {'yes' if c['all_contained'] else 'no'} "
+                         f"| {b} |")
+    edges = next((s["z2_bins"] for s in stats if s.get("z2_bins")), [])
     head = " | ".join(f"S/N {b['snr_lo']:g}-{b['snr_hi']:g}" for b in edges)
     lines += ["", "Mean z² of the CMB map's standardized residuals (m - truth)/sqrt(N), by foreground S/N "
               "(1 = calibrated; elements per map in brackets):", "",
               f"| case | r_in | hand-off | all | {head} |", "|---|---|---|---|" + "---|" * len(edges)]
     for s in stats:
+        if "z2_mean" not in s:
+            continue  # the joint posterior: no hand-off covariance
         cells = " | ".join(f"{_f(b['z2_mean'])} ({b['count_per_map']:.0f})" for b in s["z2_bins"])
         lines.append(f"| {s['case']} | {s['r_input']:g} | {_handoff(s)} | {s['z2_mean']:.3f} | {cells} |")
     with_idx = [s for s in stats if s.get("index") and s["index"]["n_z"]]

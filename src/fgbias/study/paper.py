@@ -50,6 +50,19 @@ from fgbias.study.tasks import Task, canonical_json
 
 R_INPUTS = (0.0, 0.1)
 TAU_INPUT = 0.1
+#: The joint chain's settings (``joint_options`` overrides them) and their least values: those
+#: of the former scripts/joint_ensemble.py (docs/results/joint_ensemble_nside8.md, whose chains
+#: reached R-hat 1.06-1.30 with them at Nside 8); a chain above R-hat 1.1 is rerun longer
+#: (fgbias.study.stages.JOINT_RETRIES).
+JOINT_DEFAULTS = {"iterations": 80, "burn_in": 25, "chains": 2}
+JOINT_LEAST = {"iterations": 2, "burn_in": 0, "chains": 1}
+
+
+def joint_settings(cfg) -> dict[str, int]:
+    """The joint chain's settings of a study: :data:`JOINT_DEFAULTS` with ``cfg.joint_options``."""
+    return {**JOINT_DEFAULTS, **dict(cfg.joint_options)}
+
+
 #: Fewest realizations for the coherent-residual output (its jackknife error needs three).
 RESIDUAL_MIN_REALIZATIONS = 3
 STUDY_FORMAT = "fgbias-paper-study/1"
@@ -99,6 +112,12 @@ class StudyConfig:
     #: compared in comparison.json / comparison.md (fgbias.study.ensemble.comparison_statistics),
     #: beside every case against its baseline where the two share the sky
     compare: tuple[str, ...] = ()
+    #: the joint posterior of r, the indices and the CMB map (fgbias.likelihood.joint: a Gibbs
+    #: chain, no hand-off) of every cell, beside the hand-offs' r in ensemble.md as "joint"
+    #: (what the former scripts/joint_ensemble.py ran); per-pixel indices and the exact sampler only.
+    #: ``joint_options``: iterations (kept per chain), burn_in, chains
+    joint: bool = False
+    joint_options: tuple[tuple[str, int], ...] = ()
     #: outputs only (not in the fingerprint): with RESIDUAL_MIN_REALIZATIONS or more
     #: realizations, the coherent residual of every (case, r) -- the ensemble mean of m - CMB,
     #: its chi2 and the ML r shift it predicts (fgbias.likelihood.residual) -- in ensemble.json/md
@@ -117,6 +136,8 @@ class StudyConfig:
             check_handoff_name(name)
         object.__setattr__(self, "pairs", tuple(self.pairs))
         object.__setattr__(self, "compare", tuple(self.compare))
+        opts = self.joint_options.items() if isinstance(self.joint_options, dict) else self.joint_options
+        object.__setattr__(self, "joint_options", tuple(sorted((str(k), v) for k, v in opts)))
         object.__setattr__(self, "pairs_given", tuple((str(k), float(v)) for k, v in
                                                       (self.pairs_given.items() if isinstance(self.pairs_given, dict)
                                                        else self.pairs_given)))
@@ -133,7 +154,9 @@ class StudyConfig:
                 **({} if self.share_exact_work else {"share_exact_work": False}),
                 # tau at the table's r only (the default) leaves every number the table shows as it
                 # was; tau at every input r adds rows' tau columns, marked
-                **({} if self.tau_at == "table" else {"tau_at": self.tau_at})}
+                **({} if self.tau_at == "table" else {"tau_at": self.tau_at}),
+                # present only when asked for: every other study's fingerprint is unchanged
+                **({"joint": True, "joint_options": dict(self.joint_options)} if self.joint else {})}
 
     @property
     def tau_r_inputs(self) -> tuple[float, ...]:
@@ -199,6 +222,9 @@ class CellTasks:
     #: the coherent residual of this (case, r) over all realizations (stages.residual_task), one
     #: task shared by the cells of every realization; None below RESIDUAL_MIN_REALIZATIONS
     residual: Task | None = None
+    #: the joint posterior of r, the indices and the CMB map of this cell's sky
+    #: (stages.joint_task; ``[likelihood] joint``), or None
+    joint: Task | None = None
 
 
 def cell_handoffs(cfg: StudyConfig, case: CaseConfig) -> dict[str, str]:
@@ -303,9 +329,17 @@ def build_tasks(cfg: StudyConfig) -> tuple[list[Task], list[CellTasks]]:
                                 "r_label": stages.r_label(r)},
                         deps=(sims[r].key, seps[r].key, *tau_dep, like_r[group][noise].key),
                         code_deps=stages.DIAG_CODE)
-                add(sims[r], seps[r], *like_r[group].values(), lt, *diag.values())
+                joint = None
+                if cfg.joint:
+                    # a Gibbs chain per sky: stochastic, so not shared across input r (choices.md)
+                    joint = Task(name=f"joint/case={case.id}/r={r:g}/real={k}", func="fgbias.study.stages:joint_task",
+                                 params={"model": case_n.model.model_dump(mode="json"), "tau": cfg.tau,
+                                         "seed": cfg.seed, "realization": k, "sep_seed": cfg.seed + 1000 * k,
+                                         **joint_settings(cfg)},
+                                 deps=(sims[r].key,), code_deps=stages.SEP_CODE + stages.LIKE_CODE)
+                add(sims[r], seps[r], *like_r[group].values(), lt, *diag.values(), joint)
                 cells[(k, r, case.id)] = CellTasks(case.id, r, k, sims[r], seps[r], like_r[group][cfg.noise[0]], lt,
-                                                   like_r[group], diag, stages.r_label(r))
+                                                   like_r[group], diag, stages.r_label(r), joint=joint)
     if cfg.residual and cfg.realizations >= RESIDUAL_MIN_REALIZATIONS:
         # per (case, r): the ensemble's mean map error and the r it predicts (first hand-off)
         for case in cases:
@@ -590,6 +624,18 @@ def validate_config(cfg: StudyConfig) -> None:
                 raise ConfigError(f"pair {pair}: case {cid} is not in the study")
             if cases[cid].baseline is None:
                 raise ConfigError(f"pair {pair}: case {cid} is a baseline (it has no bias to pair)")
+    for key, value in cfg.joint_options:
+        if key not in JOINT_DEFAULTS:
+            raise ConfigError(f"joint_options has an unknown option {key!r} (known: {', '.join(JOINT_DEFAULTS)})")
+        if isinstance(value, bool) or not isinstance(value, int) or value < JOINT_LEAST[key]:
+            raise ConfigError(f"joint_options {key} must be an integer >= {JOINT_LEAST[key]}, got {value!r}")
+    if cfg.joint:
+        if cfg.sampler != "exact":
+            raise ConfigError("the joint posterior is built on the exact sampler's grids: set sampler = \"exact\"")
+        for cid, case in cases.items():
+            if case.model.nside_beta not in (None, cfg.nside):
+                raise ConfigError(f"the joint posterior needs per-pixel indices; case {cid} has nside_beta "
+                                  f"{case.model.nside_beta}")
     for pair in cfg.compare:
         parts = pair.split(":") if isinstance(pair, str) else []
         if len(parts) != 2 or not all(parts) or parts[0] == parts[1]:

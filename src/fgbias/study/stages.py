@@ -129,9 +129,78 @@ def likelihood_r_task(params: dict, inputs: dict[str, Path], workdir: Path) -> d
     return {"maps": summaries}
 
 
+#: A joint chain whose R-hat (of the conditional means of r, over the chains) exceeds this did
+#: not converge: the task fails with one line instead of a posterior that looks fine.
+JOINT_RHAT_MAX = 1.1
+#: How often a chain that fails JOINT_RHAT_MAX is rerun with twice the iterations.
+JOINT_RETRIES = 2
+
+
+def joint_task(params: dict, inputs: dict[str, Path], workdir: Path) -> dict:
+    """The joint posterior of r, the indices and the CMB map of one simulated sky (no hand-off).
+
+    Params ``model`` (a ModelConfig dump, per-pixel indices), ``tau``, ``iterations``,
+    ``burn_in``, ``chains``, ``seed`` (the study's: the chain's streams are ``(seed,
+    'likelihood', realization, 'joint', chain)``), ``realization`` and ``sep_seed``; input the
+    simulation folder.  Separates it with the exact sampler (no draws: the same moments as the
+    study's separation of that sky), runs :func:`fgbias.likelihood.joint.run_joint` and writes
+    ``likelihood/r_summary.json``, ``r_grid.csv`` and the plot as ``fgbias joint`` does; returns
+    the summary (the r summary's keys, and ``diagnostics``).  A chain that did not converge
+    (R-hat > :data:`JOINT_RHAT_MAX`) is rerun with twice the iterations, up to
+    :data:`JOINT_RETRIES` times, and is then an error, as is one whose conditionals reached the
+    r grid's end.
+    """
+    from fgbias.config import ModelConfig
+    from fgbias.errors import NumericalError
+    from fgbias.io import write_json
+    from fgbias.likelihood.cli import _write_csv, source_a_lens
+    from fgbias.likelihood.joint import problem_from_separation, run_joint
+    from fgbias.likelihood.plot import plot_curve
+    from fgbias.observation import read_observation
+    from fgbias.separation import separate
+
+    simdir = _only(inputs) / "sim"
+    obs = read_observation(simdir)
+    model = ModelConfig.model_validate(params["model"])
+    a_lens = source_a_lens(simdir)[0]
+    sep = separate(obs, model, sampler="exact", n_samples=0, seed=params["sep_seed"])
+    prob = problem_from_separation(sep, obs.mask, params["tau"], a_lens)
+    # a chain whose R-hat is too large is run again, longer (the same streams, twice the kept
+    # iterations and burn-in), up to JOINT_RETRIES times; then the task fails with one line
+    n_iter, burn = int(params["iterations"]), int(params["burn_in"])
+    for attempt in range(JOINT_RETRIES + 1):
+        res = run_joint(prob, n_iter, burn, params["chains"], params["seed"], params["realization"])
+        d = res.diagnostics
+        if not d["contained"]:
+            raise NumericalError(f"a conditional of the joint chain reached r = {d['r_max']:g}: the r grid is too short")
+        if params["chains"] < 2 or d["rhat"] <= JOINT_RHAT_MAX:
+            break
+        if attempt == JOINT_RETRIES:
+            raise NumericalError(f"the joint chain did not converge (R-hat {d['rhat']:.3f} > {JOINT_RHAT_MAX} after "
+                                 f"{n_iter} kept iterations per chain); raise [likelihood] joint_options iterations")
+        n_iter, burn = 2 * n_iter, 2 * burn
+    d["retries"] = attempt
+    curve = res.curve(prob.n)
+    summary = curve.summary()
+    summary.update(param="r", method="joint", noise="joint", tau=float(params["tau"]), a_lens=float(a_lens),
+                   diagnostics=d)
+    out = Path(workdir) / "likelihood"
+    out.mkdir()
+    with np.errstate(divide="ignore"):
+        ln_post = np.log(res.posterior)
+    _write_csv(out / "r_grid.csv", ["r", "ln_posterior", "posterior"], [res.r, ln_post, res.posterior],
+               f"joint posterior of r at fixed tau = {params['tau']:g}; r dimensionless; ln_posterior natural log "
+               f"of the density per unit r, flat prior r >= 0")
+    write_json(out / "r_summary.json", summary)
+    plot_curve(curve, out / "r_likelihood.png")
+    return summary
+
+
 def r_summary(results: dict, cell, noise: str | None = None) -> dict:
     """The r likelihood summary of a study cell (``fgbias.study.paper.CellTasks``): its first
     hand-off's, or that of ``noise``."""
+    if noise == "joint":
+        return results[cell.joint.key].summary
     task = cell.like_r if noise is None else cell.like_r_by[noise]
     return results[task.key].summary["maps"][cell.r_label]
 

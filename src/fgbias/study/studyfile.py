@@ -49,6 +49,12 @@ given here, which is :class:`StudyConfig`'s own, so ``load_study("paper") == Stu
                                 # default) the largest input r only, the one the table's tau
                                 # column reads; "every": each input r (one S(tau, r_in) + N each)
 
+    joint = false               # also the joint posterior of r, the indices and the CMB map of
+                                # every cell (fgbias.likelihood.joint; per-pixel indices, exact
+                                # sampler): the hand-off "joint" of ensemble.md
+    joint_options = {}          # the chain: iterations (kept per chain, default 80), burn_in (25),
+                                # chains (2; R-hat needs 2 or more)
+
     [outputs]                   # what the study writes besides its table (not in the fingerprint)
     pairs = ["F:F2", "G:G2"]    # a case and its mitigated twin on the same maps: paired bias
                                 # statistics (fgbias.study.ensemble.paired_statistics) in
@@ -203,6 +209,14 @@ def _check_value(key: Key, v, fields: dict) -> str | None:
         from fgbias.instrument import combine
 
         return _refusal(combine, list(v))
+    if key.field == "joint_options":
+        from fgbias.study.paper import JOINT_DEFAULTS, JOINT_LEAST
+
+        for opt, val in v.items():
+            if opt not in JOINT_DEFAULTS:
+                return f"has an unknown option {opt!r} (known: {', '.join(JOINT_DEFAULTS)})"
+            if isinstance(val, bool) or not isinstance(val, int) or val < JOINT_LEAST[opt]:
+                return f"{opt} must be an integer >= {JOINT_LEAST[opt]}, got {json.dumps(val, default=str)}"
     if key.field == "pairs_given":
         for case, val in v.items():
             if not _is_number(val) or not math.isfinite(val):

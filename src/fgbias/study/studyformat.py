@@ -61,6 +61,11 @@ KEYS: tuple[Key, ...] = (
     Key("likelihood", "tau_at", "tau_at", "str", "the skies of the tau likelihood (at fixed r = r_in): table = the "
                                                  "largest input r only, the one the table's tau column reads; every = "
                                                  "each input r"),
+    Key("likelihood", "joint", "joint", "bool", "also the joint posterior of r, the indices and the CMB map of every "
+                                                "cell (a Gibbs chain, no hand-off; per-pixel indices, exact sampler), "
+                                                "as the hand-off \"joint\" of ensemble.md"),
+    Key("likelihood", "joint_options", "joint_options", "table", "the joint chain's settings: iterations (kept per "
+                                                                  "chain), burn_in, chains (defaults 80, 25, 2)"),
     Key("outputs", "pairs", "pairs", "list[str]", "pairs X:Y of a case and its mitigated twin on the same maps: "
                                                   "paired bias statistics in paired.json / paired.md (not in the "
                                                   "fingerprint)"),
@@ -126,7 +131,7 @@ def _default_note(key: Key, defaults) -> str:
     if key.field is None or key.field in ("name", "description"):
         return ""
     v = getattr(defaults, key.field)
-    if key.field == "pairs_given":
+    if key.field in ("pairs_given", "joint_options"):
         v = dict(v)
     return f"; default {_value([] if v is None else v)}"
 
@@ -152,7 +157,7 @@ def study_toml(cfg, name: str | None = None, description: str | None = None) -> 
                 v = [] if v is None else list(v)
             if key.field in ("cases", "instrument"):
                 v = [_absolute(x) for x in v]
-            if key.field == "pairs_given":
+            if key.field in ("pairs_given", "joint_options"):
                 v = dict(v)
             values[(key.section, key.name)] = v
     lines = [f"# fgbias study file, format {FORMAT}: every key explicit (keys, units and defaults:",
