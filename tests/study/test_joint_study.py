@@ -65,7 +65,9 @@ def test_bad_joint_settings_are_refused_first(tmp_path, capsys, extra, message):
 
 
 def test_joint_needs_per_pixel_indices(tmp_path, capsys):
-    (tmp_path / "s.toml").write_text(STUDY.format(extra="").replace('ids = ["2", "F"]', 'ids = ["2", "F4"]'))
+    # at Nside 8 F4's Nside-4 patches are patches (at the Nside 4 of the other tests, pixels)
+    (tmp_path / "s.toml").write_text(STUDY.format(extra="").replace('ids = ["2", "F"]', 'ids = ["2", "F4"]')
+                                     .replace("nside = 4", "nside = 8"))
     assert main(["paper", "--study", str(tmp_path / "s.toml"), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
     assert "needs per-pixel indices; case F4" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
