@@ -160,6 +160,16 @@ def _refusal(check, *args) -> str | None:
     return None
 
 
+def _int_options_problem(v: dict, least: dict[str, int]) -> str | None:
+    """The problem with a table of integer options whose names and least values are ``least``."""
+    for opt, val in v.items():
+        if opt not in least:
+            return f"has an unknown option {opt!r} (known: {', '.join(least)})"
+        if isinstance(val, bool) or not isinstance(val, int) or val < least[opt]:
+            return f"{opt} must be an integer >= {least[opt]}, got {json.dumps(val, default=str)}"
+    return None
+
+
 def _check_value(key: Key, v, fields: dict) -> str | None:
     """The problem with the (typed) value of ``key``, or None; ranges and names, before any run."""
     if key.name == "format" and v != FORMAT:
@@ -210,23 +220,16 @@ def _check_value(key: Key, v, fields: dict) -> str | None:
 
         return _refusal(combine, list(v))
     if key.field == "joint_options":
-        from fgbias.study.paper import JOINT_DEFAULTS, JOINT_LEAST
+        from fgbias.study.paper import JOINT_LEAST
 
-        for opt, val in v.items():
-            if opt not in JOINT_DEFAULTS:
-                return f"has an unknown option {opt!r} (known: {', '.join(JOINT_DEFAULTS)})"
-            if isinstance(val, bool) or not isinstance(val, int) or val < JOINT_LEAST[opt]:
-                return f"{opt} must be an integer >= {JOINT_LEAST[opt]}, got {json.dumps(val, default=str)}"
+        return _int_options_problem(v, JOINT_LEAST)
     if key.field == "pairs_given":
         for case, val in v.items():
             if not _is_number(val) or not math.isfinite(val):
                 return f"{case} must be a finite bias in sigma, got {json.dumps(val, default=str)}"
     if key.field == "separation_options":
-        for opt, val in v.items():
-            if opt not in SEPARATION_OPTIONS:
-                return f"has an unknown option {opt!r} (known: {', '.join(SEPARATION_OPTIONS)})"
-            if isinstance(val, bool) or not isinstance(val, int) or val < SEPARATION_OPTIONS[opt]:
-                return f"{opt} must be an integer >= {SEPARATION_OPTIONS[opt]}, got {json.dumps(val, default=str)}"
+        if (problem := _int_options_problem(v, SEPARATION_OPTIONS)):
+            return problem
         if "sim_draws" in v:
             from fgbias.separation.handoff import check_sim_draws
 
