@@ -347,6 +347,18 @@ def paired_from_biases(bx: np.ndarray, by: np.ndarray, given: float | None = Non
     return out
 
 
+def realization_biases(cfg, by: dict, results: dict, cid: str, base: str, r: float) -> np.ndarray:
+    """The table's bias of case ``cid`` against ``base`` in each realization, in ``cid``'s sigma:
+    ``(mean_cid - mean_base) / sigma_cid`` (first hand-off); ``by``: (case, r, realization) -> cell."""
+    from fgbias.study.stages import r_summary
+
+    out = []
+    for k in range(cfg.realizations):
+        s, b = r_summary(results, by[(cid, r, k)]), r_summary(results, by[(base, r, k)])
+        out.append((s["mean"] - b["mean"]) / s["sigma"])
+    return np.asarray(out)
+
+
 def paired_statistics(cfg, cells, results, baselines: dict[str, str | None]) -> list[dict]:
     """One record per input r and pair ``X:Y`` of ``cfg.pairs`` (the study's first hand-off).
 
@@ -357,17 +369,10 @@ def paired_statistics(cfg, cells, results, baselines: dict[str, str | None]) -> 
     realization; :func:`paired_from_biases` gives the statistics, with ``cfg.pairs_given[X]``
     as the bias of X at which Y is predicted.  ``baselines``: each case id's baseline id.
     """
-    from fgbias.study.stages import r_summary
-
     by = {(c.case, c.r, c.realization): c for c in cells}
 
     def biases(cid: str, r: float) -> np.ndarray:
-        base = baselines[cid]
-        out = []
-        for k in range(cfg.realizations):
-            s, b = r_summary(results, by[(cid, r, k)]), r_summary(results, by[(base, r, k)])
-            out.append((s["mean"] - b["mean"]) / s["sigma"])
-        return np.asarray(out)
+        return realization_biases(cfg, by, results, cid, baselines[cid], r)
 
     records = []
     for r in cfg.r_inputs:
@@ -447,8 +452,6 @@ def comparison_statistics(cfg, cells, results, baselines: dict[str, str | None],
     """
     from scipy.stats import norm
 
-    from fgbias.study.stages import r_summary
-
     by = {(c.case, c.r, c.realization): c for c in cells}
     noise = cfg.noise[0]
     records = []
@@ -481,12 +484,7 @@ def comparison_statistics(cfg, cells, results, baselines: dict[str, str | None],
                 rec["decisive_for_y"] = float(np.mean(dz > EVIDENCE_DECISIVE))
             base = baselines.get(x)
             if base is not None:
-                def bias(cid: str) -> np.ndarray:
-                    return np.array([(r_summary(results, by[(cid, r, k)])["mean"]
-                                      - r_summary(results, by[(base, r, k)])["mean"])
-                                     / r_summary(results, by[(cid, r, k)])["sigma"] for k in range(cfg.realizations)])
-
-                bx, bw = bias(x), bias(y)
+                bx, bw = (realization_biases(cfg, by, results, cid, base, r) for cid in (x, y))
                 for key, v in (("bias_x", bx), ("bias_y", bw)):
                     rec[key], rec[key + "_se"], _ = _mean_se(v)
                 if dz is not None:
