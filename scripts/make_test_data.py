@@ -51,6 +51,8 @@ PYSM_FIELDS = {
     "check2synch_30p0_64": "QU",      # model-4 index, test 2's synchrotron at 30 GHz
     "check2synch_100p0_64": "QU",     # model-4 index, test 2's synchrotron at 100 GHz
     "check1therm_353p0_64": "IQU",    # the dust templates
+    "check1therm_30p0_64": "QU",      # d1 dust at 30 GHz: the shipped d1 index and temperature maps
+    "check1therm_100p0_64": "QU",     # d1 dust at 100 GHz: the same
     "check4freef_30p0_64": "I",       # the free-free template and index
     "check4freef_100p0_64": "I",      # the free-free index, test D at 100 GHz
     "check3spinn_30p0_64": "I",       # the AME template

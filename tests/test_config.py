@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from fgbias import config
-from fgbias.config import CASE_ORDER, EXTRA_CASES, Prior, case_from_dict, case_ids, dump_toml, get_case, load_toml, with_overrides
+from fgbias.config import CASE_ORDER, EXTRA_CASES, FUTURE_CASES, Prior, case_from_dict, case_ids, dump_toml, get_case, load_toml, with_overrides
 from fgbias.errors import ConfigError
 from fgbias.instrument import combine, instrument_from_dict, load_instrument, preset_names
 from fgbias.seeds import STREAMS, stable_hash, stream
@@ -24,8 +24,9 @@ from fgbias.units import pixel_side_arcmin
 
 
 def test_every_table1_case_is_embedded() -> None:
-    assert case_ids() == CASE_ORDER + EXTRA_CASES
+    assert case_ids() == CASE_ORDER + EXTRA_CASES + FUTURE_CASES
     assert EXTRA_CASES == ["F5", "G5", "H5", "I5"]
+    assert FUTURE_CASES == ["C1", "Cc", "C1c", "V", "VT", "L", "BT"]
     assert CASE_ORDER == ["1", "2", "A", "B", "C", "D", "E", "F", "G", "H", "I", "F2", "G2", "F3", "F4", "H4"]
 
 
@@ -35,7 +36,7 @@ def test_cases_simulate_what_table1_says() -> None:
         assert sim.nside == 16 and sim.mask.kind == "p06like" and sim.mask.fsky == 0.74, cid
         assert sim.cmb.tau == 0.1 and sim.dust.pol_fraction == 0.04, cid
     # synchrotron: uniform -3, or the model-4 map for 2 and the prior-mismatch tests on its sky
-    for cid in ("1", "A", "B", "C", "D", "E", "H", "I", "H4", "H5", "I5"):
+    for cid in ("1", "A", "B", "C", "D", "E", "H", "I", "H4", "H5", "I5", *FUTURE_CASES):
         assert s[cid].synchrotron.beta == -3.0, cid
     # F5-I5 simulate exactly what F-I do (only the model learns its priors)
     for cid in ("F", "G", "H", "I"):
@@ -44,12 +45,17 @@ def test_cases_simulate_what_table1_says() -> None:
         assert s[cid].synchrotron.beta == "model4", cid
     assert s["C"].synchrotron.model == "curved_power_law" and s["C"].synchrotron.curvature == -0.3
     assert s["C"].synchrotron.nu0_ghz == 23.0
+    assert s["Cc"] == s["C"] and s["C1c"] == s["C1"] and s["C1"].synchrotron.curvature == -0.1
+    assert s["VT"] == s["V"] and s["BT"] == s["B"]
     # dust: power law 1.5 at 353 GHz, two-component (FDS99 model 7) for A and B
     for cid in case_ids():
         d = s[cid].dust
-        if cid in ("A", "B"):
+        if cid in ("A", "B", "BT"):
             assert d.model == "two_component"
             assert (d.alpha1, d.alpha2, d.f1, d.q1_over_q2, d.t2_k) == (1.5, 2.6, 0.0309, 11.2, 16.4)
+        elif cid in ("V", "VT", "L"):  # issue 22: the d1 maps, and a line-of-sight spread about them
+            assert (d.model, d.beta, d.temperature_k) == ("mbb" if cid != "L" else "mbb_los", "d1", "d1"), cid
+            assert (d.los_sigma_t_k, d.los_sigma_beta) == ((3.0, 0.1) if cid == "L" else (0.0, 0.0)), cid
         else:
             assert (d.model, d.beta, d.nu0_ghz) == ("power_law", 1.5, 353.0), cid
     # extra components, 1% polarized: free-free in D, spinning dust in E

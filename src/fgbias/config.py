@@ -87,10 +87,19 @@ class SynchrotronSim(_Strict):
 
 class DustSim(_Strict):
     enabled: bool = True
-    model: Literal["power_law", "mbb", "two_component"] = "power_law"
-    beta: float = Field(1.5, description="emissivity index (power_law, mbb)")
+    model: Literal["power_law", "mbb", "mbb_los", "two_component"] = "power_law"
+    beta: float | Literal["d1"] = Field(
+        1.5, description="emissivity index (power_law, mbb, mbb_los), or 'd1': the PySM-d1 map (Planck 2015 "
+        "Commander; fgbias/data/dust_d1_nside64.fits, 1.26-1.79)")
     # gt=0 (test-suite fix): a negative temperature or frequency gave finite but meaningless maps
-    temperature_k: float = Field(19.6, gt=0, description="temperature of the one-component mbb [K]")
+    temperature_k: float | Literal["d1"] = Field(
+        19.6, description="temperature of the one-component mbb [K], or 'd1': the PySM-d1 map (14-31 K)")
+    # mbb_los: a line-of-sight superposition of modified black bodies about (beta, T) -- the SED
+    # distortion that moment expansions address (Chluba et al. 2017); Gaussian spreads, integrated
+    # by Gauss-Hermite quadrature over the fraction of the 353 GHz emission (fgbias.sed.mbb_los)
+    los_sigma_t_k: float = Field(0.0, ge=0, description="mbb_los: rms of T along the line of sight [K]")
+    los_sigma_beta: float = Field(0.0, ge=0, description="mbb_los: rms of beta along the line of sight")
+    los_points: int = Field(5, ge=2, le=20, description="mbb_los: Gauss-Hermite nodes per spread")
     nu0_ghz: float = Field(353.0, gt=0, description="template frequency")
     polarization: Literal["fraction", "template"] = Field(
         "fraction",
@@ -117,6 +126,31 @@ class DustSim(_Strict):
         if not 0.0 <= v <= 1.0:
             raise ValueError(f"pol_fraction must be in [0, 1], got {v}")
         return v
+
+    @field_validator("temperature_k")
+    @classmethod
+    def _temperature(cls, v):
+        if v != "d1" and not v > 0:
+            raise ValueError(f"temperature_k must be greater than 0 K, or 'd1', got {v}")
+        return v
+
+    @model_validator(mode="after")
+    def _los(self) -> "DustSim":
+        if "d1" in (self.beta, self.temperature_k) and self.model not in ("mbb", "mbb_los"):
+            raise ValueError(f"the d1 maps are a modified black body's: model 'mbb' or 'mbb_los', not {self.model!r}")
+        if self.model == "mbb_los":
+            if self.los_sigma_t_k == 0 and self.los_sigma_beta == 0:
+                raise ValueError("mbb_los needs los_sigma_t_k or los_sigma_beta > 0 (otherwise it is mbb)")
+            t_min = 14.14 if self.temperature_k == "d1" else float(self.temperature_k)
+            from numpy.polynomial.hermite_e import hermegauss
+
+            z = float(max(hermegauss(self.los_points)[0]))
+            if t_min - z * self.los_sigma_t_k <= 2.0:
+                raise ValueError(f"mbb_los: T - {z:.2f} los_sigma_t_k reaches {t_min - z * self.los_sigma_t_k:.2f} K "
+                                 f"(the coldest node must stay above 2 K); lower los_sigma_t_k or los_points")
+        elif self.los_sigma_t_k or self.los_sigma_beta:
+            raise ValueError(f"los_sigma_t_k / los_sigma_beta apply to model 'mbb_los' only, not {self.model!r}")
+        return self
 
 
 class FreeFreeSim(_Strict):
@@ -257,11 +291,40 @@ class ModelConfig(_Strict):
     amplitude_prior: Literal["auto", "flat", "jeffreys"] = Field(
         "auto", description="amplitude prior: 'flat' (the paper), 'jeffreys' (conditional Jeffreys "
         "prior, |A^T N^-1 A|^(1/2) per element), or 'auto' (flat per pixel, jeffreys when nside_beta < nside)")
+    # issue 22, item 3: a parameter with one value for the whole sky (the dust temperature, a
+    # synchrotron curvature), fitted by its marginal posterior over all units first
+    # (fgbias.separation.global_fit); the prior given in its component is that value's prior
+    global_params: list[str] = Field(
+        [], description="parameters with one sky-wide value, <component>_<parameter> (e.g. dust_temperature_k), "
+        "fitted by their marginal posterior before the separation; at most one")
 
     @field_validator("nside_beta")
     @classmethod
     def _nside_beta(cls, v: int | None) -> int | None:
         return None if v is None else _check_nside(v, 1, 64, "nside_beta")
+
+    @model_validator(mode="after")
+    def _global(self) -> "ModelConfig":
+        if self.global_params:
+            if self.index_prior == "empirical_bayes":
+                raise ValueError("global_params and index_prior = 'empirical_bayes' do not combine: "
+                                 "learn the priors or fit a sky-wide value, not both")
+            if len(self.global_params) > 1:
+                raise ValueError(f"at most one global parameter, got {self.global_params}")
+            self.global_path(self.global_params[0])
+        return self
+
+    def global_path(self, name: str) -> tuple[str, str]:
+        """(component, key) of a global parameter ``<component>_<key>`` that the model has free."""
+        for comp, c in self.components():
+            for key in ("beta", "curvature", "temperature_k", "nu_peak_ghz"):
+                if name == f"{comp}_{key}" and hasattr(c, key):
+                    if not isinstance(getattr(c, key), Prior):
+                        raise ValueError(f"global parameter {name!r} needs a prior ({{ mean = ..., sigma = ... }}) "
+                                         f"in [model.{comp}], not a fixed value")
+                    return comp, key
+        raise ValueError(f"unknown global parameter {name!r}: give <component>_<parameter> of a free parameter "
+                         f"of the model, e.g. dust_temperature_k or synchrotron_curvature")
 
     def components(self) -> list[tuple[str, BaseModel]]:
         """Foreground components in model order (the CMB is always first and implicit)."""
@@ -317,7 +380,11 @@ def describe_simulation(sim: SimulationConfig) -> str:
         parts.append(f"sync {s.model.replace('_', '-')} beta={b}" + (f" C={s.curvature:g}" if s.model == "curved_power_law" else ""))
     d = sim.dust
     if d.enabled:
-        parts.append({"power_law": f"dust power-law beta={d.beta:g}", "mbb": f"dust mbb beta={d.beta:g} T={d.temperature_k:g}K",
+        b = "d1 map" if d.beta == "d1" else f"{d.beta:g}"
+        t = "d1 map" if d.temperature_k == "d1" else f"{d.temperature_k:g}K"
+        parts.append({"power_law": f"dust power-law beta={b}", "mbb": f"dust mbb beta={b} T={t}",
+                      "mbb_los": f"dust mbb line-of-sight superposition about beta={b} T={t} "
+                                 f"(rms {d.los_sigma_beta:g}, {d.los_sigma_t_k:g}K)",
                       "two_component": "dust 2-component (FDS99 model 7)"}[d.model])
     if sim.freefree.enabled:
         parts.append(f"{100 * sim.freefree.pol_fraction:g}% pol free-free")
@@ -350,6 +417,8 @@ def describe_model(model: ModelConfig) -> str:
         parts.append(f"indices at Nside {model.nside_beta}")
     if model.index_prior != "fixed":
         parts.append("index priors learned (empirical Bayes)")
+    if model.global_params:
+        parts.append(f"one sky-wide {', '.join(model.global_params)} fitted")
     if model.amplitude_prior != "auto":
         parts.append(f"{model.amplitude_prior} amplitude prior")
     return "; ".join(parts)
@@ -428,11 +497,15 @@ CASE_ORDER = ["1", "2", "A", "B", "C", "D", "E", "F", "G", "H", "I", "F2", "G2",
 #: Embedded cases beyond the paper that the default study leaves out (``fgbias paper --cases`` runs
 #: them): F5-I5 learn their index priors (issue 9, item 5), 100-200 exact-sampler passes each.
 EXTRA_CASES = ["F5", "G5", "H5", "I5"]
+#: The future-mission study's cases beyond Table 1 (issue 22; ``fgbias paper --study future``):
+#: milder curvature, d1-like varying dust, a line-of-sight superposition, and the paper's fitted
+#: extensions (one sky-wide curvature or dust temperature).
+FUTURE_CASES = ["C1", "Cc", "C1c", "V", "VT", "L", "BT"]
 
 
 def case_ids() -> list[str]:
     cases = _embedded()
-    known = CASE_ORDER + EXTRA_CASES
+    known = CASE_ORDER + EXTRA_CASES + FUTURE_CASES
     return [c for c in known if c in cases] + sorted(set(cases) - set(known))
 
 

@@ -78,6 +78,40 @@ def modified_blackbody(nu_ghz, nu0_ghz, beta, temperature_k):
     )
 
 
+def mbb_los(nu_ghz, nu0_ghz, beta, temperature_k, sigma_beta=0.0, sigma_t_k=0.0, points=5):
+    """A line-of-sight superposition of modified black bodies, in antenna temperature.
+
+    Along each line of sight the dust column is spread over index and temperature as independent
+    Gaussians about ``(beta, T)`` with rms ``sigma_beta`` and ``sigma_t_k``; each layer emits
+    ``nu^beta B_nu(T)`` per unit column, and the sum is normalized to 1 at ``nu0``::
+
+        f(nu) = E_z[ g(nu; b, t) ] / E_z[ g(nu0; b, t) ],   g = (nu/nu0)^b nu / (e^{h nu/k t} - 1),
+        b = beta + sigma_beta z_b,   t = T + sigma_t_k z_t.
+
+    Weighting by column, not by each layer's share of the pivot emission, keeps cold layers faint
+    as they are (a share of the 353 GHz emission fixed for arbitrarily cold dust diverges at low
+    frequency).  Integrated by ``points``-node probabilists' Gauss-Hermite quadrature in each
+    spread; the caller keeps ``T - z_max sigma_t_k`` positive (:class:`fgbias.config.DustSim`
+    checks > 2 K).  To second order in the spreads this is the moment expansion of Chluba, Hill &
+    Abitbol (2017); the quadrature keeps every order.  ``beta``, ``temperature_k`` may be arrays.
+    """
+    from numpy.polynomial.hermite_e import hermegauss
+
+    z, w = hermegauss(int(points))
+    w = w / w.sum()
+    zb, wb = (z, w) if sigma_beta > 0 else (np.zeros(1), np.ones(1))
+    zt, wt = (z, w) if sigma_t_k > 0 else (np.zeros(1), np.ones(1))
+    beta = np.asarray(beta, dtype=float)
+    t = np.asarray(temperature_k, dtype=float)
+    num = den = 0.0
+    for a, wa in zip(zb, wb):
+        for c, wc in zip(zt, wt):
+            b, tt = beta + sigma_beta * a, t + sigma_t_k * c
+            num = num + wa * wc * power_law(nu_ghz, nu0_ghz, b) * _planck_rj_shape(nu_ghz, tt)
+            den = den + wa * wc * _planck_rj_shape(nu0_ghz, tt)
+    return num / den
+
+
 #: Finkbeiner, Davis & Schlegel (1999) model 7 parameters, and their reference frequency.
 FDS_MODEL7 = {
     "alpha1": 1.5,

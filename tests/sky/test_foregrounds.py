@@ -187,3 +187,73 @@ def test_user_templates(tmp_path, ref) -> None:
     _close(np.hypot(*truth_dust[353.0]), 0.04 * i353)
     cos = np.sum(truth_dust[353.0] * qu353, axis=0) / (np.hypot(*truth_dust[353.0]) * np.hypot(*qu353))
     np.testing.assert_allclose(cos, 1.0, atol=1e-10)
+
+
+def test_d1_dust_matches_pysm(pysm2) -> None:
+    """The shipped d1 index and temperature maps, applied to PySM's own 353 GHz Q/U, give PySM's
+    d1 Q/U at 30 and 100 GHz (an independent reference: PySM 2's output, not our derivation).
+    Float32 data: 1e-6 of the polarized intensity."""
+    from fgbias.config import DustSim, SimulationConfig
+
+    d353 = pysm2("check1therm_353p0", "QU")
+    sim = SimulationConfig(nside=64, dust=DustSim(model="mbb", beta="d1", temperature_k="d1",
+                                                  polarization="template"))
+    (sync, dust) = build_foregrounds(sim, real_templates(64), 64)
+    np.testing.assert_allclose(dust.get_emission(353.0), d353, rtol=1e-6, atol=1e-6 * np.abs(d353).max())
+    for nu in (30.0, 100.0):
+        ref = pysm2(f"check1therm_{nu:g}p0", "QU")
+        err = np.abs(dust.get_emission(nu) - ref) / np.hypot(*ref)
+        assert err.max() < 1e-6, (nu, err.max())
+    # the maps span what Planck's Commander fit does
+    t = real_templates(64)
+    assert 1.2 < t.dust_beta_d1.min() < t.dust_beta_d1.max() < 1.9
+    assert 13.0 < t.dust_t_d1.min() < t.dust_t_d1.max() < 32.0
+
+
+def test_mbb_los_against_direct_integration() -> None:
+    """The line-of-sight superposition's quadrature against scipy's adaptive integral over the
+    Gaussian spreads, its normalization at the pivot, and its zero-spread limit (the mbb)."""
+    from scipy import constants, integrate, stats
+
+    hk = constants.h / constants.k * 1e9  # K per GHz
+    beta, t, sb, st = 1.55, 19.0, 0.15, 2.0
+
+    def column(nu, zb, zt):  # nu^beta B_nu(T) per unit column, in antenna temperature (up to a constant)
+        b, tt = beta + sb * zb, t + st * zt
+        return stats.norm.pdf(zb) * stats.norm.pdf(zt) * (nu / 353.0) ** b * nu / np.expm1(hk * nu / tt)
+
+    def integral(nu):  # T >= 3 K over +-8 sigma: the Gaussian's mass beyond is 1e-15
+        return integrate.dblquad(lambda zt, zb: column(nu, zb, zt), -8, 8, -8, 8, epsabs=0, epsrel=1e-12)[0]
+
+    den = integral(353.0)
+    for nu in (40.0, 140.0, 402.0, 600.0):
+        ref = integral(nu) / den
+        got = sed.mbb_los(nu, 353.0, beta, t, sigma_beta=sb, sigma_t_k=st, points=16)
+        assert abs(got / ref - 1) < 1e-8, (nu, got, ref)
+        # the default 5 nodes: a smooth integrand, 1e-4 already
+        assert abs(sed.mbb_los(nu, 353.0, beta, t, sb, st) / ref - 1) < 1e-4
+        # and the distortion, far from the pivot, is not small against that: it is not the mbb
+        if nu in (40.0, 600.0):
+            assert abs(sed.modified_blackbody(nu, 353.0, beta, t) / ref - 1) > 1e-3
+    assert sed.mbb_los(353.0, 353.0, beta, t, sb, st) == pytest.approx(1.0, rel=1e-14)
+    np.testing.assert_allclose(sed.mbb_los(100.0, 353.0, np.array([1.4, 1.6]), np.array([18.0, 22.0])),
+                               sed.modified_blackbody(100.0, 353.0, np.array([1.4, 1.6]), np.array([18.0, 22.0])),
+                               rtol=1e-14)
+
+
+def test_dust_d1_and_los_options_are_checked() -> None:
+    from pydantic import ValidationError
+
+    from fgbias.config import DustSim
+
+    with pytest.raises(ValidationError, match="d1"):
+        DustSim(model="power_law", beta="d1")
+    with pytest.raises(ValidationError, match="mbb_los"):
+        DustSim(model="mbb", los_sigma_t_k=2.0)
+    with pytest.raises(ValidationError, match="los_sigma"):
+        DustSim(model="mbb_los")
+    with pytest.raises(ValidationError, match="2 K"):
+        DustSim(model="mbb_los", temperature_k=10.0, los_sigma_t_k=4.0)
+    with pytest.raises(ValidationError, match="temperature_k"):
+        DustSim(model="mbb", temperature_k=-1.0)
+    DustSim(model="mbb_los", beta="d1", temperature_k="d1", los_sigma_t_k=3.0, los_sigma_beta=0.1)

@@ -66,7 +66,7 @@ def test_builtin_litebird_loads_and_validates():
 
 
 def test_builtins_are_listed_shipped_and_named_in_the_help(capsys):
-    assert BUILTIN_STUDIES == ("litebird", "paper")
+    assert BUILTIN_STUDIES == ("future", "litebird", "paper")
     for name in BUILTIN_STUDIES:
         # package data (hatch ships everything under src/fgbias, as data/instruments.toml)
         assert resources.files("fgbias.data.studies").joinpath(f"{name}.toml").is_file()
@@ -282,3 +282,16 @@ def test_case_file_baseline_is_another_case_file(tmp_path):
     assert [c.id for c in cases] == ["2z", "Cz"] and cases[1].baseline == "2z"
     with pytest.raises(ConfigError, match="needs its baseline case 2z"):
         resolve_cases(["1", str(tmp_path / "mis.toml")])
+
+
+def test_builtin_future_loads_and_validates():
+    """The future-mission study (issue 22): every Table-1 case LiteBIRD can re-observe but the
+    patch variants, the new mismatches and their fitted extensions, at r = 0, 0.001 and 0.01, each
+    extension compared with its simple fit on the same sky."""
+    cfg = load_study("future")
+    validate_config(cfg)
+    assert cfg.instrument == ("litebird",) and cfg.r_inputs == (0.0, 0.001, 0.01) and cfg.name == "future"
+    assert {"C1", "V", "L", "Cc", "C1c", "VT", "BT"} <= set(cfg.cases)
+    for pair in cfg.compare:
+        x, y = (get_case(c) for c in pair.split(":"))
+        assert x.simulation == y.simulation, pair

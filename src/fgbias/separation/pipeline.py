@@ -229,6 +229,14 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
 
         model, learned = learn_index_prior(model, obs, grid)
         learned["wall_s"] = time.perf_counter() - t_start
+    fitted = None
+    if isinstance(model, ModelConfig) and model.global_params:
+        # issue 22, item 3: a sky-wide parameter (T_d, a curvature) fitted to all units first
+        from fgbias.separation.global_fit import fit_global_params
+
+        t0 = time.perf_counter()
+        model, fitted = fit_global_params(model, obs, grid)
+        fitted["wall_s"] = time.perf_counter() - t0
     sm, obs_sel = build_model(model, obs, sampler)
     geom = make_geometry(obs_sel.nside, model.nside_beta, model.qu_common)
     d, w = unit_data(obs_sel, geom)
@@ -239,6 +247,9 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
     if learned is not None:
         diagnostics["index_prior"] = learned
         timings["index_prior_s"] = learned["wall_s"]
+    if fitted is not None:
+        diagnostics["global_params"] = fitted
+        timings["global_params_s"] = fitted["wall_s"]
     grid_info: dict = {"free_parameters_per_unit": sm.n_dim}
     settings = {"sampler": sampler, "n_samples": int(n_samples), "seed": int(seed),
                 "reference_sky": reference_sky is not None,

@@ -169,6 +169,10 @@ class SeparationResult:
         m = self.geometry.unit_map(np.asarray(values))
         return m[None] if self.geometry.qu_common else m
 
+    @property
+    def _global_offset(self) -> float:
+        return float(self.diagnostics.get("global_params", {}).get("log_evidence_offset", 0.0))
+
     def summary(self) -> dict:
         """The content of ``separation.json`` (without provenance and caller extras)."""
         lz = self.log_evidence
@@ -193,8 +197,12 @@ class SeparationResult:
                                  f"the {self.model.amplitude_prior.name} amplitude prior (density |A^T N^-1 A|^(1/2) "
                                  f"per element; comparable only with the same amplitude prior)") +
                              ", spectral prior normalized over its bounds, Gaussian noise normalization included",
-                             "total": float(np.sum(lz)) if np.all(np.isfinite(lz)) else None,
-                             "method": self.diagnostics.get("log_evidence_method", "quadrature")},
+                             # a sky-wide parameter's Laplace integral (fgbias.separation.global_fit) is
+                             # not in the per-unit maps, which are conditional on its fitted value
+                             "total": (float(np.sum(lz)) + self._global_offset) if np.all(np.isfinite(lz)) else None,
+                             "global_offset": self._global_offset,
+                             "method": self.diagnostics.get("log_evidence_method", "quadrature") + (
+                                 "; plus the Laplace integral over the global parameter" if self._global_offset else "")},
             "handoffs": {name: {"file": covariance_filename(name), "summary": _handoff_summary(name)}
                          for name in ("marginal", *self.handoff_covariances)},
             "timings_s": self.timings,

@@ -41,14 +41,19 @@ class Synchrotron:
 
 @dataclass(frozen=True)
 class ThermalDust:
-    """Thermal dust from a Q/U template at ``nu0_ghz``: power law, one- or two-component MBB."""
+    """Thermal dust from a Q/U template at ``nu0_ghz``: power law, one- or two-component MBB,
+    or a line-of-sight superposition of MBBs (``mbb_los``).
+
+    ``beta`` and ``temperature_k`` are numbers (uniform) or maps (the PySM-d1 ones).
+    """
 
     qu: np.ndarray
     model: str = "power_law"
-    beta: float = 1.5
-    temperature_k: float = 19.6
+    beta: float | np.ndarray = 1.5
+    temperature_k: float | np.ndarray = 19.6
     two_component: dict | None = None
     nu0_ghz: float = 353.0
+    los: dict | None = None
     name: str = "dust"
 
     def sed(self, nu_ghz: float):
@@ -56,6 +61,8 @@ class ThermalDust:
             return sed.power_law(nu_ghz, self.nu0_ghz, self.beta)
         if self.model == "mbb":
             return sed.modified_blackbody(nu_ghz, self.nu0_ghz, self.beta, self.temperature_k)
+        if self.model == "mbb_los":
+            return sed.mbb_los(nu_ghz, self.nu0_ghz, self.beta, self.temperature_k, **(self.los or {}))
         if self.model == "two_component":
             return sed.two_component_dust(nu_ghz, self.nu0_ghz, **(self.two_component or {}))
         raise ValueError(f"unknown dust model {self.model!r}")
@@ -120,8 +127,11 @@ def build_foregrounds(sim: SimulationConfig, templates: Templates, nside: int) -
     dqu = dust_qu(d, templates, nside)
     if d.enabled:
         two = dict(t2=d.t2_k, alpha1=d.alpha1, alpha2=d.alpha2, f1=d.f1, q1_over_q2=d.q1_over_q2)
-        comps.append(ThermalDust(qu=d.amplitude_scale * dqu, model=d.model, beta=d.beta, temperature_k=d.temperature_k,
-                                 two_component=two, nu0_ghz=d.nu0_ghz))
+        beta = templates.dust_beta_d1 if d.beta == "d1" else float(d.beta)
+        temp = templates.dust_t_d1 if d.temperature_k == "d1" else float(d.temperature_k)
+        los = dict(sigma_beta=d.los_sigma_beta, sigma_t_k=d.los_sigma_t_k, points=d.los_points)
+        comps.append(ThermalDust(qu=d.amplitude_scale * dqu, model=d.model, beta=beta, temperature_k=temp,
+                                 two_component=two, nu0_ghz=d.nu0_ghz, los=los if d.model == "mbb_los" else None))
     gamma = 0.5 * np.arctan2(dqu[1], dqu[0])
     if sim.freefree.enabled:
         f = sim.freefree

@@ -171,9 +171,10 @@ def spectral_truth(models: list, npix: int) -> dict[str, tuple[np.ndarray, str, 
             if m.curvature != 0.0:
                 out["curvature_synchrotron"] = (full(m.curvature), DIMENSIONLESS, "true synchrotron curvature C")
         elif isinstance(m, ThermalDust):
-            if m.model in ("power_law", "mbb"):
+            # a line-of-sight superposition is written as the centre of its spreads
+            if m.model in ("power_law", "mbb", "mbb_los"):
                 out["beta_dust"] = (full(m.beta), DIMENSIONLESS, f"true dust index ({m.model}, pivot {m.nu0_ghz:g} GHz)")
-            if m.model == "mbb":
+            if m.model in ("mbb", "mbb_los"):
                 out["temperature_dust"] = (full(m.temperature_k), "K", "true dust temperature")
         elif isinstance(m, PolarizedFraction) and m.sed_kind == "free_free":
             out["beta_freefree"] = (full(m.beta), DIMENSIONLESS, "true free-free index")

@@ -25,16 +25,22 @@ COLUMNS = ("SYNC_Q23", "SYNC_U23", "SYNC_BETA_MODEL4", "DUST_I353", "DUST_Q353",
            "FREEFREE_I30", "AME_I30", "MASK_STAT")
 
 
+#: The PySM-d1-like dust index (dimensionless) and temperature (K) maps, in their own file
+#: (``fgbias/data/dust_d1_nside64.fits``, ``scripts/derive_dust_d1.py``).
+D1_COLUMNS = ("DUST_BETA_D1", "DUST_T_D1")
+
+
 @lru_cache(maxsize=1)
 def _shipped64() -> dict[str, np.ndarray]:
-    ref = resources.files("fgbias.data").joinpath("templates_nside64.fits")
-    with resources.as_file(ref) as path:
-        data = hp.read_map(str(path), field=tuple(range(len(COLUMNS))), dtype=np.float64)
     out = {}
-    for name, col in zip(COLUMNS, data):
-        col = np.asarray(col)
-        col.setflags(write=False)
-        out[name] = col
+    for fname, cols in (("templates_nside64.fits", COLUMNS), ("dust_d1_nside64.fits", D1_COLUMNS)):
+        ref = resources.files("fgbias.data").joinpath(fname)
+        with resources.as_file(ref) as path:
+            data = hp.read_map(str(path), field=tuple(range(len(cols))), dtype=np.float64)
+        for name, col in zip(cols, data):
+            col = np.asarray(col)
+            col.setflags(write=False)
+            out[name] = col
     return out
 
 
@@ -69,6 +75,8 @@ class Templates:
     dust_i, dust_qu : (npix,), (2, npix) dust intensity and Q/U at 353 GHz
     freefree_i : (npix,) free-free intensity at 30 GHz
     ame_i : (npix,) spinning dust intensity at 30 GHz
+    dust_beta_d1, dust_t_d1 : (npix,) PySM-d1 dust index (dimensionless) and temperature (K),
+        averaged over the Nside-64 sub-pixels (first order in their spread, as the model-4 index)
     """
 
     sync_qu: np.ndarray
@@ -77,6 +85,8 @@ class Templates:
     dust_qu: np.ndarray
     freefree_i: np.ndarray
     ame_i: np.ndarray
+    dust_beta_d1: np.ndarray | None = None
+    dust_t_d1: np.ndarray | None = None
 
     @property
     def dust_angle(self) -> np.ndarray:
@@ -94,6 +104,8 @@ def real_templates(nside: int) -> Templates:
         dust_qu=np.stack([t["DUST_Q353"], t["DUST_U353"]]),
         freefree_i=t["FREEFREE_I30"],
         ame_i=t["AME_I30"],
+        dust_beta_d1=t["DUST_BETA_D1"],
+        dust_t_d1=t["DUST_T_D1"],
     )
 
 
@@ -134,7 +146,8 @@ def gaussian_templates(nside: int, seed: int, realization: int, slope_sync: floa
         out[name] = field * np.sqrt(np.mean(ref**2) / np.mean(field**2))
     p_dust = np.hypot(*out["dust"])
     return Templates(sync_qu=out["sync"], sync_beta=real.sync_beta, dust_i=p_dust / 0.04, dust_qu=out["dust"],
-                     freefree_i=real.freefree_i, ame_i=real.ame_i)
+                     freefree_i=real.freefree_i, ame_i=real.ame_i, dust_beta_d1=real.dust_beta_d1,
+                     dust_t_d1=real.dust_t_d1)
 
 
 def user_qu_template(path: str, nside: int, freq_ghz: float) -> tuple[np.ndarray, np.ndarray | None]:

@@ -14,7 +14,7 @@ from fgbias.errors import ConfigError
 def paper_cmd(
     out: Annotated[Path, typer.Option("--out", help="output folder (resumed if it holds this study)")] = Path("fgbias_paper"),
     study: Annotated[str, typer.Option("--study", help="study file (TOML, format fgbias-study/1) or built-in study: "
-                                       "paper (the default) or litebird; the flags below override its keys where given")] = "paper",
+                                       "paper (the default), litebird (the LiteBIRD zero point) or future (the future-mission study); the flags below override its keys where given")] = "paper",
     quick: Annotated[bool, typer.Option("--quick", help="reduced run at Nside 8 (a few minutes)")] = False,
     realizations: Annotated[Optional[int], typer.Option("--realizations", help="independent seeds per case (default: the study's, 1)",
                                                         show_default=False)] = None,

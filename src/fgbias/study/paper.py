@@ -381,6 +381,8 @@ def _se(v) -> float | None:
 def _r_columns(per: list[dict], base: list[dict] | None) -> dict:
     """The r columns of a row from per-realization r summaries (and the baseline's, paired)."""
     rb = [(s["mean"] - b["mean"]) / s["sigma"] for s, b in zip(per, base)] if base is not None else []
+    # the same bias in r itself, beside a mission's delta-r budget (LiteBIRD: 0.001 in total)
+    dr = [s["mean"] - b["mean"] for s, b in zip(per, base)] if base is not None else []
 
     def avg(key: str) -> float:
         return float(np.mean([s[key] for s in per]))
@@ -392,7 +394,8 @@ def _r_columns(per: list[dict], base: list[dict] | None) -> dict:
             "r_upper95": avg("upper95"), "r_ml": avg("ml"),
             "r_detection_sigma": avg("detection_sigma"),
             "r_detached_fraction": detached, "r_detached": detached >= 0.5,
-            "r_bias_sigma": float(np.mean(rb)) if rb else None, "r_bias_sigma_se": _se(rb)}
+            "r_bias_sigma": float(np.mean(rb)) if rb else None, "r_bias_sigma_se": _se(rb),
+            "r_delta": float(np.mean(dr)) if dr else None, "r_delta_se": _se(dr)}
 
 
 def aggregate(cfg: StudyConfig, cells: list[CellTasks], results: dict) -> list[dict]:
@@ -457,6 +460,63 @@ def _alt_cells(row: dict | None, noise: str) -> str:
     return f"| {c['r_mean']:.{dec}f} ± {c['r_sigma']:.{dec}f} | {_fmt_bias(c['r_bias_sigma'], c['r_bias_sigma_se'])} "
 
 
+#: The total systematic budget on r of a LiteBIRD-class mission (LiteBIRD Collaboration 2023,
+#: PTEP 2023 042F01, section 3: delta r < 0.001 for all systematics together), against which a
+#: mission study's absolute bias is shown (:func:`mission_table_markdown`).
+DELTA_R_REQUIREMENT = 0.001
+
+
+def mission_table_markdown(rows: list[dict], requirement: float = DELTA_R_REQUIREMENT) -> str:
+    """The Table-2 analogue of a mission study (channels other than the paper's Planck): for
+    every input r, the recovered r, the bias in sigma and as an absolute delta r (mean over the
+    realizations, against the baseline on the same skies), marked where it exceeds the
+    requirement; then tau and its bias at the tau likelihood's input r."""
+    by = {(r["case"], r["r_input"]): r for r in rows}
+    ids = list(dict.fromkeys(r["case"] for r in rows))
+    r_ins = sorted({r["r_input"] for r in rows})
+    sig = [r["r_sigma"] for r in rows if r.get("r_sigma")]
+    dec = max(3, 1 - math.floor(math.log10(min(sig)))) if sig and min(sig) > 0 else 3
+
+    def rr(v: float) -> str:
+        return f"{v:.{dec}f}"
+
+    def dr_txt(row) -> str:
+        if row is None or row.get("r_delta") is None:
+            return "---"
+        se = row.get("r_delta_se")
+        mark = " ✗" if abs(row["r_delta"]) > requirement else ""
+        return f"{row['r_delta']:+.{dec}f}" + (f" ± {se:.{dec}f}" if se is not None else "") + mark
+
+    head = "| Test |" + "".join(f" r (r={r:g}) | bias (σ) | Δr |" for r in r_ins) + " τ | τ bias (σ) |"
+    out = [head, "|---|" + "---|---|---|" * len(r_ins) + "---|---|"]
+    for cid in ids:
+        cells = []
+        for r in r_ins:
+            row = by.get((cid, r))
+            if row is None:
+                cells.append(" | | |")
+                continue
+            detected = r > 0 or row["r_detached"]
+            rt = f"{rr(row['r_mean'])} ± {rr(row['r_sigma'])}" if detected else f"< {rr(row['r_upper95'])}"
+            cells.append(f" {rt} | {_fmt_bias(row['r_bias_sigma'], row['r_bias_sigma_se'])} | {dr_txt(row)} |")
+        ref = next((by[(cid, r)] for r in reversed(r_ins) if (cid, r) in by and by[(cid, r)]["tau_mean"] is not None),
+                   by.get((cid, r_ins[-1])))
+        tau = f"{ref['tau_mean']:.3f} ± {ref['tau_sigma']:.3f}" if ref and ref["tau_mean"] is not None else "—"
+        tb = _fmt_bias(ref["tau_bias_sigma"], ref["tau_bias_sigma_se"]) if ref else "---"
+        out.append(f"| ({cid}) {ref['name']} |" + "".join(cells) + f" {tau} | {tb} |")
+    n = rows[0].get("realizations", 1) if rows else 1
+    out += ["", f"r and σ: means over {n} realization(s); r_in = 0 shows the 95% upper limit unless zero is "
+            f"detached.  Bias: (r − r_baseline)/σ on the same skies, ± its standard error; Δr: r − r_baseline.  "
+            f"✗: |Δr| above the requirement δr < {requirement:g} (LiteBIRD, all systematics together)."]
+    return "\n".join(out) + "\n"
+
+
+def study_table_markdown(rows: list[dict], cfg) -> str:
+    """The study's table: the paper's layout on the paper's Planck channels, the mission layout
+    (:func:`mission_table_markdown`) where the study observes every case with other channels."""
+    return mission_table_markdown(rows) if cfg.instrument else table_markdown(rows)
+
+
 def table_markdown(rows: list[dict]) -> str:
     """The table laid out as the paper's Table 2, ours beside the paper's."""
     by = {(r["case"], r["r_input"]): r for r in rows}
@@ -514,6 +574,7 @@ def table_markdown(rows: list[dict]) -> str:
 
 
 CSV_KEYS = ["case", "name", "r_input", "noise", "handoff", "r_mean", "r_mean_se", "r_sigma", "r_upper95", "r_detached", "r_bias_sigma", "r_bias_sigma_se",
+            "r_delta", "r_delta_se",
             "chi2_per_n",
             "tau_mean", "tau_mean_se", "tau_sigma", "tau_bias_sigma", "tau_bias_sigma_se", "paper_r_mean", "paper_r_sigma",
             "paper_r_upper95", "paper_r_bias_sigma", "paper_tau_mean", "paper_tau_sigma", "paper_tau_bias_sigma",
@@ -700,7 +761,7 @@ def _run_locked(out, cfg, tasks, cells, executor, workers, scheduler, progress, 
     t_tasks = time.perf_counter() - t0
     rows = aggregate(cfg, cells, results)
     atomic_write_json(out / "table.json", rows)
-    atomic_write_text(out / "table.md", table_markdown(rows))
+    atomic_write_text(out / "table.md", study_table_markdown(rows, cfg))
     atomic_write_text(out / "table.csv", table_csv(rows))
     ens = ensemble_statistics(cfg, cells, results, {row["case"]: row["baseline"] for row in rows})
     atomic_write_json(out / "ensemble.json", ens)
@@ -735,5 +796,5 @@ def _run_locked(out, cfg, tasks, cells, executor, workers, scheduler, progress, 
                "executor": executor, "workers": workers, "total_wall_s": time.perf_counter() - t_start}
     prov = provenance(study=cfg.as_dict(), fingerprint=cfg.fingerprint)
     atomic_write_json(out / "provenance.json", {**prov, "timings": timings})
-    write_report(out, rows, figures, prov, timings, table_markdown(rows), cfg.as_dict())
+    write_report(out, rows, figures, prov, timings, study_table_markdown(rows, cfg), cfg.as_dict())
     return {"rows": rows, "timings": timings, "figures": figures, "ensemble": ens}
