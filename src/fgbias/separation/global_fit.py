@@ -119,7 +119,12 @@ def fit_global_params(model: ModelConfig, obs, grid=None) -> tuple[ModelConfig, 
                 cache[key] = float(np.sum(post.log_evidence)) + lp
         return cache[key]
 
-    res = minimize_scalar(lambda t: -log_post(t), bounds=(lo, hi), method="bounded",
+    def objective(t: float) -> float:
+        f = log_post(t)
+        # an unresolvable point is far from the maximum: a large finite value keeps Brent's arithmetic finite
+        return -f if math.isfinite(f) else 1e300
+
+    res = minimize_scalar(objective, bounds=(lo, hi), method="bounded",
                           options={"xatol": XATOL * prior.sigma, "maxiter": 200})
     t_hat = float(res.x)
     f0 = log_post(t_hat)
