@@ -89,6 +89,7 @@ def _register_optional() -> None:
         ("fgbias.likelihood.cli", "likelihood_cmd", "likelihood"),
         ("fgbias.likelihood.joint_cli", "joint_cmd", "joint"),
         ("fgbias.study.cli", "paper_cmd", "paper"),
+        ("fgbias.study.cli", "compare_cmd", "compare"),
     ):
         try:
             mod = importlib.import_module(module)

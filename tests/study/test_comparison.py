@@ -51,8 +51,14 @@ def _cells(out):
 def test_pairs_and_numbers_from_the_separations(study):
     recs = json.loads((study / "comparison.json").read_text())
     pairs = {(q["x"], q["y"], q["r_input"]): q for q in recs}
-    # F against its baseline 2 (same sky) automatically; A against 1 is not (different skies)
-    assert {(x, y) for x, y, _ in pairs} == {("F", "2"), ("A", "B")}
+    # F against its baseline 2 (same sky) automatically; A and B against 1 (different skies, same
+    # CMB and noise) only for the chi2 the mismatch costs, never with an evidence
+    assert {(x, y, q["kind"]) for (x, y, _), q in pairs.items()} == {
+        ("F", "2", "baseline"), ("A", "B", "compare"), ("A", "1", "same_noise"), ("B", "1", "same_noise")}
+    for (x, y, r), q in pairs.items():
+        if q["kind"] == "same_noise":
+            assert q["delta_ln_z"] is None and "different skies" in q["delta_ln_z_note"] and q["bias_y"] is None
+            assert q["bias_x"] is not None and "evidence" not in q["verdict"]
     cells = _cells(study)
     for (x, y, r), q in pairs.items():
         dchi2, dlnz = [], []
@@ -65,8 +71,9 @@ def test_pairs_and_numbers_from_the_separations(study):
         assert q["delta_chi2"] == pytest.approx(np.mean(dchi2), rel=1e-9)
         assert q["delta_chi2_se"] == pytest.approx(np.std(dchi2, ddof=1) / math.sqrt(2), rel=1e-9)
         assert q["delta_chi2_sigma"] == pytest.approx(np.mean(dchi2) / math.sqrt(2 * q["n_data"]), rel=1e-9)
-        assert q["delta_ln_z"] == pytest.approx(np.mean(dlnz), rel=1e-6, abs=1e-6)
-        assert q["decisive_for_y"] == np.mean(np.array(dlnz) > EVIDENCE_DECISIVE)
+        if q["kind"] != "same_noise":
+            assert q["delta_ln_z"] == pytest.approx(np.mean(dlnz), rel=1e-6, abs=1e-6)
+            assert q["decisive_for_y"] == np.mean(np.array(dlnz) > EVIDENCE_DECISIVE)
     # the bias of X in its sigma against X's baseline, realization by realization (the table's)
     q = pairs[("F", "2", 0.1)]
     b = []
@@ -76,7 +83,7 @@ def test_pairs_and_numbers_from_the_separations(study):
         b.append((sx["mean"] - s2["mean"]) / sx["sigma"])
     assert q["bias_x"] == pytest.approx(np.mean(b), rel=1e-9) and q["bias_y"] == 0.0
     text = (study / "comparison.md").read_text()
-    assert "| 0.1 | F | 2 | 2 |" in text and "| A | B |" in text
+    assert "| 0.1 | F | 2 | 2 |" in text and "| A | B |" in text and "| A | 1 ‡ |" in text
     assert (study / "figures" / "model_comparison.png").stat().st_size > 10_000
 
 
@@ -111,3 +118,23 @@ def test_compare_refuses_different_skies(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "simulate different skies" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "out").exists()
+
+
+def test_compare_command_draws_several_studies_in_one_figure(study, tmp_path, capsys):
+    """``fgbias compare``: one figure from several study folders (Planck and LiteBIRD side by side in
+    docs/future_study.md); a figure already there, or a folder without a comparison, is refused
+    with one line and exit 2, before anything is drawn, and the existing file is left as it was."""
+    from PIL import Image
+
+    png = tmp_path / "both.png"
+    assert main(["compare", str(study), str(study), "--out", str(png)]) == 0
+    assert "2 studies" in capsys.readouterr().out
+    with Image.open(png) as im:
+        assert im.format == "PNG" and im.size[0] > 800
+    before = png.read_bytes()
+    assert main(["compare", str(study), "--out", str(png)]) == 2
+    assert png.read_bytes() == before
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "exists" in err[0]
+    assert main(["compare", str(tmp_path), "--out", str(tmp_path / "x.png")]) == 2
+    assert "comparison.json" in capsys.readouterr().err and not (tmp_path / "x.png").exists()

@@ -220,3 +220,34 @@ def test_realizations_average_and_standard_error(tmp_path):
     assert f"{row['tau_mean']:.3f} ± {row['tau_mean_se']:.3f}" in line
     assert g["r_mean"] == pytest.approx(row["r_mean"], rel=1e-12)
     assert "Realizations per cell: 3" in text
+
+
+def test_mission_table_gives_delta_r_beside_the_requirement():
+    """A mission study's table (issue 22, item 1): every input r, the bias in sigma and as delta r
+    (the mean of r - r_baseline over the realizations, its SE from their scatter), marked where
+    |delta r| exceeds the 0.001 requirement; the numbers are recomputed here by hand."""
+    from fgbias.study.paper import DELTA_R_REQUIREMENT, _r_columns, mission_table_markdown
+
+    def summ(mean, sigma):
+        return {"mean": mean, "sigma": sigma, "upper95": mean + 2 * sigma, "ml": mean, "detection_sigma": mean / sigma}
+
+    base = [summ(0.0011, 0.0005), summ(0.0008, 0.0005), summ(0.0012, 0.0005)]
+    case = [summ(0.0031, 0.0006), summ(0.0030, 0.0006), summ(0.0029, 0.0006)]
+    cols = _r_columns(case, base)
+    d = [c["mean"] - b["mean"] for c, b in zip(case, base)]
+    assert cols["r_delta"] == pytest.approx(sum(d) / 3, rel=1e-12)
+    sd = math.sqrt(sum((x - sum(d) / 3) ** 2 for x in d) / 2)
+    assert cols["r_delta_se"] == pytest.approx(sd / math.sqrt(3), rel=1e-12)
+    assert DELTA_R_REQUIREMENT == 0.001
+
+    def row(cid, r, cols):
+        return {"case": cid, "name": f"case {cid}", "r_input": r, "tau_mean": None, "tau_sigma": None,
+                "tau_bias_sigma": None, "tau_bias_sigma_se": None, "realizations": 3, **cols}
+
+    rows = [row("1", 0.001, _r_columns(base, None)), row("X", 0.001, cols),
+            row("Y", 0.001, _r_columns([summ(b["mean"] + 0.0004, 0.0005) for b in base], base))]
+    text = mission_table_markdown(rows)
+    lines = {ln.split("|")[1].strip(): ln for ln in text.splitlines() if ln.startswith("| (")}
+    assert "✗" in lines["(X) case X"] and f"{cols['r_delta']:+.5f}" in lines["(X) case X"]
+    assert "✗" not in lines["(Y) case Y"] and "+0.00040" in lines["(Y) case Y"]
+    assert "---" in lines["(1) case 1"] and "δr < 0.001" in text

@@ -90,3 +90,40 @@ def paper_cmd(
     for stage, s in t["stages"].items():
         typer.echo(f"  {stage:16s} {s['tasks']:3d} tasks ({s['computed']} computed, {s['cached']} cached), "
                    f"{s['seconds']:.1f} s task time")
+
+
+def compare_cmd(
+    studies: Annotated[list[Path], typer.Argument(help="study output folders (of fgbias paper), each with its comparison.json")],
+    out: Annotated[Path, typer.Option("--out", help="the figure to write (PNG; must not exist)")] = Path("model_comparison.png"),
+) -> None:
+    """One detectability-against-bias figure for several studies (issue 22: Planck and LiteBIRD side by side).
+
+    Reads each folder's comparison.json (written by every study with a compared pair) and marks
+    each study's points with its own symbol, labelled by the study's instrument (or 'Planck
+    (Table 1)' for the cases' own channels) and Nside.
+    """
+    import json
+
+    from fgbias.study.figures import comparison_figure
+
+    if out.exists():
+        raise ConfigError(f"--out {out} exists; fgbias compare does not overwrite a file it did not just write")
+    if not out.parent.is_dir():
+        raise ConfigError(f"--out {out}: folder {out.parent} does not exist")
+    groups = {}
+    for d in studies:
+        comp, study = d / "comparison.json", d / "study.json"
+        if not (comp.is_file() and study.is_file()):
+            raise ConfigError(f"{d} is not a study folder with compared pairs (no comparison.json / study.json)")
+        try:
+            records, cfg = json.loads(comp.read_text()), json.loads(study.read_text())["config"]
+        except (ValueError, KeyError) as exc:
+            raise ConfigError(f"{d}: unreadable comparison.json or study.json ({exc})") from None
+        inst = "+".join(cfg.get("instrument") or []) or "Planck (Table 1)"
+        label = f"{inst}, Nside {cfg.get('nside')}, {cfg.get('realizations')} real."
+        while label in groups:
+            label += "'"
+        groups[label] = records
+    if not comparison_figure(out, groups):
+        raise ConfigError("no compared pair with an r bias in the studies given")
+    typer.echo(f"wrote {out} ({len(groups)} studies)")

@@ -421,6 +421,13 @@ def comparison_pairs(cfg, cases: dict) -> list[tuple[str, str, str]]:
         base = case.baseline
         if base in cases and cases[base].simulation == case.simulation:
             out.append((cid, base, "baseline"))
+    # a case on another sky than its baseline's (a wrong SED, an extra component) has no matched
+    # fit of its own sky; its baseline, the matched fit of the same CMB and noise, gives the chi2
+    # that the mismatch costs (an oracle number: an analyst has no such fit), never an evidence
+    for cid, case in cases.items():
+        base = case.baseline
+        if base in cases and cases[base].simulation != case.simulation:
+            out.append((cid, base, "same_noise"))
     for pair in cfg.compare:
         x, y = pair.split(":")
         if (x, y) not in {(a, b) for a, b, _ in out}:
@@ -474,11 +481,14 @@ def comparison_statistics(cfg, cells, results, baselines: dict[str, str | None],
             same_amps = all(a["amplitudes"] == b["amplitudes"] and a.get("amplitude_prior") == b.get("amplitude_prior")
                             for a, b in zip(fx, fy))
             have = all(a["log_evidence"] is not None and b["log_evidence"] is not None for a, b in zip(fx, fy))
-            dz = np.array([b["log_evidence"] - a["log_evidence"] for a, b in zip(fx, fy)]) if same_amps and have else None
+            same_sky = why != "same_noise"
+            dz = (np.array([b["log_evidence"] - a["log_evidence"] for a, b in zip(fx, fy)])
+                  if same_amps and have and same_sky else None)
             if dz is None:
                 rec["delta_ln_z"] = rec["delta_ln_z_se"] = rec["decisive_for_y"] = None
-                rec["delta_ln_z_note"] = ("the two models have different amplitudes or amplitude priors" if not same_amps
-                                          else "an evidence is missing (more than 3 free parameters per unit)")
+                rec["delta_ln_z_note"] = ("different skies: the two evidences are of different data" if not same_sky
+                                          else "the two models have different amplitudes or amplitude priors"
+                                          if not same_amps else "an evidence is missing (more than 3 free parameters per unit)")
             else:
                 rec["delta_ln_z"], rec["delta_ln_z_se"], _ = _mean_se(dz)
                 rec["decisive_for_y"] = float(np.mean(dz > EVIDENCE_DECISIVE))
@@ -487,6 +497,8 @@ def comparison_statistics(cfg, cells, results, baselines: dict[str, str | None],
                 bx, bw = (realization_biases(cfg, by, results, cid, base, r) for cid in (x, y))
                 for key, v in (("bias_x", bx), ("bias_y", bw)):
                     rec[key], rec[key + "_se"], _ = _mean_se(v)
+                if not same_sky:  # Y is X's baseline itself: its bias against itself is no number
+                    rec["bias_y"] = rec["bias_y_se"] = None
                 if dz is not None:
                     rec["bias_adaptive"], rec["bias_adaptive_se"], _ = _mean_se(np.where(dz > EVIDENCE_DECISIVE, bw, bx))
             rec["verdict"] = comparison_verdict(rec)
@@ -508,8 +520,10 @@ def comparison_verdict(rec: dict) -> str:
 
 def comparison_markdown(records: list[dict]) -> str:
     """The model comparison as a Markdown table."""
-    lines = [f"Model comparison on the same sky (the study's first hand-off for r): X the fit under test, Y another model "
-             f"of its sky (its baseline where they share the simulation: the matched fit). Δχ² = χ²_X − χ²_Y of the "
+    lines = [f"Model comparison (the study's first hand-off for r): X the fit under test, Y another model "
+             f"of its sky (its baseline where they share the simulation: the matched fit), or, marked ‡, X's baseline on "
+             f"its own sky with the same CMB and noise (no matched fit of X's sky exists: Δχ² is then the χ² the mismatch "
+             f"costs, an oracle number, and there is no evidence). Δχ² = χ²_X − χ²_Y of the "
              f"separations (total posterior-mean χ², n data), mean ± SE over the realizations and in units of the χ²'s "
              f"own scatter √(2n) with its p-value; the p-value of χ²_X alone (median; flagged: p < {CHI2_P_FLAG:g}); "
              f"ΔlnZ = ln Z_Y − ln Z_X (exact sampler; decisive: > {EVIDENCE_DECISIVE:g}); r bias in σ against X's "
@@ -522,7 +536,8 @@ def comparison_markdown(records: list[dict]) -> str:
         dec = "—" if q["decisive_for_y"] is None else f"{q['decisive_for_y']:.2f}"
         b = [("—" if q.get(k) is None else f"{q[k]:+.2f} ± {_f(q.get(k + '_se'), '{:.2f}')}")
              for k in ("bias_x", "bias_y", "bias_adaptive")]
-        lines.append(f"| {q['r_input']:g} | {q['x']} | {q['y']} | {q['realizations']} "
+        mark = " ‡" if q.get("kind") == "same_noise" else ""
+        lines.append(f"| {q['r_input']:g} | {q['x']} | {q['y']}{mark} | {q['realizations']} "
                      f"| {q['delta_chi2']:+.1f} ± {_f(q['delta_chi2_se'], '{:.1f}')} "
                      f"| {q['delta_chi2_sigma']:+.2f} ({q['delta_chi2_p']:.2g}) | {q['chi2_p_x_median']:.2g} "
                      f"| {q['flagged_by_chi2']:.2f} | {q['chi2_excess_sigma_y']:+.2f} | {dz} | {dec} "

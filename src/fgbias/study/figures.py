@@ -349,31 +349,47 @@ def make_figures(out: Path, cfg, cells, results, comparison: list[dict] | None =
 
 def _comparison_figure(fig_dir: Path, records: list[dict]) -> list[str]:
     """``model_comparison.png``: detectability (x) against the r bias in sigma (y)."""
+    return ["model_comparison.png"] if comparison_figure(fig_dir / "model_comparison.png", {"": records}) else []
+
+
+#: Markers of the studies in one comparison figure (``fgbias compare``), in the order given.
+STUDY_MARKERS = ("o", "s", "^", "D", "v", "P")
+
+
+def comparison_figure(path: Path, groups: dict[str, list[dict]]) -> bool:
+    """Detectability (x: Delta chi^2 in its own sigma, and Delta ln Z) against the r bias of X in
+    its sigma (y), one point per compared pair and input r, from one or more studies' comparison
+    records (:func:`fgbias.study.ensemble.comparison_statistics`): colour = input r, marker =
+    study (``groups``: label -> records; one unlabelled group for a study's own figure).  An open
+    circle is the adaptive choice's bias (Y where ln B > 5).  Returns False when there is nothing
+    to draw."""
     from scipy.stats import norm
 
     from fgbias.study.ensemble import CHI2_P_FLAG, EVIDENCE_DECISIVE
 
-    rec = [q for q in records if q.get("bias_x") is not None]
-    if not rec:
-        return []
+    groups = {k: [q for q in v if q.get("bias_x") is not None] for k, v in groups.items()}
+    if not any(groups.values()):
+        return False
     fig, axes = plt.subplots(1, 2, figsize=(10.5, 4.2))
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    r_ins = sorted({q["r_input"] for q in rec})
+    r_ins = sorted({q["r_input"] for v in groups.values() for q in v})
     for ax, key, label in ((axes[0], "delta_chi2_sigma", r"$\Delta\chi^2 / \sqrt{2n}$  (X − Y)"),
                            (axes[1], "delta_ln_z", r"$\Delta\ln Z = \ln Z_Y - \ln Z_X$")):
         xs = []
-        for q in rec:
-            if q.get(key) is None:
-                continue
-            c = colors[r_ins.index(q["r_input"]) % len(colors)]
-            se = q.get(key + "_se") if key == "delta_ln_z" else (
-                None if q.get("delta_chi2_se") is None else q["delta_chi2_se"] / math.sqrt(2.0 * q["n_data"]))
-            ax.errorbar(q[key], q["bias_x"], xerr=se, yerr=q.get("bias_x_se"), fmt="o", color=c, ms=5, capsize=2)
-            if q.get("bias_adaptive") is not None and key == "delta_ln_z":
-                ax.plot(q[key], q["bias_adaptive"], "o", mfc="none", color=c, ms=9)
-            ax.annotate(f"{q['x']}:{q['y']}", (q[key], q["bias_x"]), fontsize=7, xytext=(4, 3),
-                        textcoords="offset points")
-            xs.append(q[key])
+        for g, (name, rec) in enumerate(groups.items()):
+            marker = STUDY_MARKERS[g % len(STUDY_MARKERS)]
+            for q in rec:
+                if q.get(key) is None:
+                    continue
+                c = colors[r_ins.index(q["r_input"]) % len(colors)]
+                se = q.get(key + "_se") if key == "delta_ln_z" else (
+                    None if q.get("delta_chi2_se") is None else q["delta_chi2_se"] / math.sqrt(2.0 * q["n_data"]))
+                ax.errorbar(q[key], q["bias_x"], xerr=se, yerr=q.get("bias_x_se"), fmt=marker, color=c, ms=5, capsize=2)
+                if q.get("bias_adaptive") is not None and key == "delta_ln_z":
+                    ax.plot(q[key], q["bias_adaptive"], "o", mfc="none", color=c, ms=9)
+                ax.annotate(f"{q['x']}:{q['y']}", (q[key], q["bias_x"]), fontsize=7, xytext=(4, 3),
+                            textcoords="offset points")
+                xs.append(q[key])
         if not xs:
             ax.set_visible(False)
             continue
@@ -388,11 +404,13 @@ def _comparison_figure(fig_dir: Path, records: list[dict]) -> list[str]:
         ax.set_ylabel("r bias of X (σ)")
     handles = [plt.Line2D([], [], marker="o", ls="", color=colors[i % len(colors)], label=f"r_in = {r:g}")
                for i, r in enumerate(r_ins)]
+    handles += [plt.Line2D([], [], marker=STUDY_MARKERS[g % len(STUDY_MARKERS)], ls="", color="0.3", label=name)
+                for g, name in enumerate(groups) if name]
     handles.append(plt.Line2D([], [], marker="o", ls="", mfc="none", color="k", ms=9,
                               label="adaptive: Y where ln B > 5"))
     axes[0].legend(handles=handles, fontsize=7, loc="best")
     fig.suptitle("Would a goodness-of-fit check have caught it? (realization mean ± SE)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(fig_dir / "model_comparison.png", dpi=110)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
-    return ["model_comparison.png"]
+    return True

@@ -432,6 +432,10 @@ def aggregate(cfg: StudyConfig, cells: list[CellTasks], results: dict) -> list[d
                    "tau_mean_se": _se([s["mean"] for s in tau]) if tau else None,
                    "tau_sigma": float(np.mean([s["sigma"] for s in tau])) if tau else None,
                    "tau_bias_sigma": float(np.mean(tb)) if tb else None, "tau_bias_sigma_se": _se(tb),
+                   # a tau posterior piled against the shipped spectra's edge (0.03-0.2) is no
+                   # measurement: the tables show a bound there, never the grid's edge as a value
+                   "tau_contained": bool(all(s.get("contained", True) for s in tau)) if tau else None,
+                   "r_contained": bool(all(r_summary(results, c, cfg.noise[0]).get("contained", True) for c in mine)),
                    "realizations": cfg.realizations, "by_noise": by_noise}
             # the paper's numbers are for Planck at r = 0 and 0.1: shown only beside those
             if not cfg.instrument and r in (0.0, 0.1):
@@ -440,6 +444,17 @@ def aggregate(cfg: StudyConfig, cells: list[CellTasks], results: dict) -> list[d
                 row.update({k: None for k in _fmt_paper(case, 0.1)})
             rows.append(row)
     return rows
+
+
+def _tau_cells(ref: dict | None) -> tuple[str, str]:
+    """The tau value and bias cells of a row: a bound where the posterior is not contained in the
+    shipped spectra's tau range (the edge is the grid's, not the data's)."""
+    if ref is None or ref.get("tau_mean") is None:
+        return "—", "---"
+    if ref.get("tau_contained") is False:
+        edge = 0.2 if ref["tau_mean"] > 0.1 else 0.03
+        return (f"{'≥' if edge > 0.1 else '≤'} {edge:g} (edge)", "beyond the range")
+    return f"{ref['tau_mean']:.3f} ± {ref['tau_sigma']:.3f}", _fmt_bias(ref["tau_bias_sigma"], ref["tau_bias_sigma_se"])
 
 
 def _fmt(v, nd=3):
@@ -501,10 +516,14 @@ def mission_table_markdown(rows: list[dict], requirement: float = DELTA_R_REQUIR
             cells.append(f" {rt} | {_fmt_bias(row['r_bias_sigma'], row['r_bias_sigma_se'])} | {dr_txt(row)} |")
         ref = next((by[(cid, r)] for r in reversed(r_ins) if (cid, r) in by and by[(cid, r)]["tau_mean"] is not None),
                    by.get((cid, r_ins[-1])))
-        tau = f"{ref['tau_mean']:.3f} ± {ref['tau_sigma']:.3f}" if ref and ref["tau_mean"] is not None else "—"
-        tb = _fmt_bias(ref["tau_bias_sigma"], ref["tau_bias_sigma_se"]) if ref else "---"
+        tau, tb = _tau_cells(ref)
         out.append(f"| ({cid}) {ref['name']} |" + "".join(cells) + f" {tau} | {tb} |")
     n = rows[0].get("realizations", 1) if rows else 1
+    if any(r.get("tau_contained") is False for r in rows):
+        out += ["", "τ ≥ 0.2 (edge): in some realization the τ posterior lies against the edge of the shipped "
+                "spectra (τ = 0.03-0.2), so no τ or τ bias is given (the mismatch moves τ beyond what fgbias computes)."]
+    if any(r.get("r_contained") is False for r in rows):
+        out += ["", "r not contained in its grid in some realization: see the cells' r_summary.json."]
     out += ["", f"r and σ: means over {n} realization(s); r_in = 0 shows the 95% upper limit unless zero is "
             f"detached.  Bias: (r − r_baseline)/σ on the same skies, ± its standard error; Δr: r − r_baseline.  "
             f"✗: |Δr| above the requirement δr < {requirement:g} (LiteBIRD, all systematics together)."]
@@ -556,14 +575,14 @@ def table_markdown(rows: list[dict]) -> str:
 
         r1_txt = f"{rr(r1['r_mean'])} ± {rr(r1['r_sigma'])}" if r1 else ""
         r1_pap = f"{r1['paper_r_mean']:.3f} ± {r1['paper_r_sigma']:.3f}" if r1 and r1["paper_r_mean"] is not None else "—"
-        tau_txt = f"{ref['tau_mean']:.3f} ± {ref['tau_sigma']:.3f}" if ref["tau_mean"] is not None else "—"
+        tau_txt, tau_bias_txt = _tau_cells(ref)
         tau_pap = f"{ref['paper_tau_mean']:.3f} ± {ref['paper_tau_sigma']:.3f}" if ref["paper_tau_mean"] is not None else "—"
         mark = " †" if ref.get("handoff") and ref["handoff"] != common else ""
         out.append(
             f"| ({cid}) {ref['name']}{mark} | {r0_txt(r0)} | {r0_txt(r0, True)} | {r1_txt} | {r1_pap} "
             f"| {_fmt_bias(r1['r_bias_sigma'], r1['r_bias_sigma_se']) if r1 else ''} | {(r1 or {}).get('paper_r_bias_sigma') or '—'} "
             + "".join(_alt_cells(r1, a) for a in alts) +
-            f"| {tau_txt} | {tau_pap} | {_fmt_bias(ref['tau_bias_sigma'], ref['tau_bias_sigma_se'])} "
+            f"| {tau_txt} | {tau_pap} | {tau_bias_txt} "
             f"| {ref.get('paper_tau_bias_sigma') or '—'} |"
         )
     if marked:
@@ -574,7 +593,7 @@ def table_markdown(rows: list[dict]) -> str:
 
 
 CSV_KEYS = ["case", "name", "r_input", "noise", "handoff", "r_mean", "r_mean_se", "r_sigma", "r_upper95", "r_detached", "r_bias_sigma", "r_bias_sigma_se",
-            "r_delta", "r_delta_se",
+            "r_delta", "r_delta_se", "r_contained", "tau_contained",
             "chi2_per_n",
             "tau_mean", "tau_mean_se", "tau_sigma", "tau_bias_sigma", "tau_bias_sigma_se", "paper_r_mean", "paper_r_sigma",
             "paper_r_upper95", "paper_r_bias_sigma", "paper_tau_mean", "paper_tau_sigma", "paper_tau_bias_sigma",
