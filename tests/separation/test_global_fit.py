@@ -123,3 +123,24 @@ def test_global_fit_refuses_what_it_cannot_do() -> None:
         fit_global_params(narrow, _sky(0))
     with pytest.raises(ConfigError, match="one global parameter"):
         fit_global_params(m.model_copy(update={"global_params": []}), _sky(0))
+
+
+def test_maximize_1d_finds_the_highest_of_two_maxima() -> None:
+    """The bug the scan fixes: on a broad local maximum beside a narrow, higher one, bounded
+    Brent alone stops at the wrong one (as it did on one Planck sky of test C, curvature +0.80
+    against a maximum near -0.5); the scan-then-Brent maximizer finds the higher one, and an
+    unresolvable (non-finite) region does not stop it."""
+    from scipy.optimize import minimize_scalar
+
+    from fgbias.separation.global_fit import maximize_1d
+
+    def f(t: float) -> float:
+        if 1.9 < t < 2.1:
+            return -math.inf
+        return max(-0.5 * ((t - 0.8) / 0.5) ** 2, 40.0 - 0.5 * ((t + 1.6) / 0.05) ** 2)
+
+    brent = minimize_scalar(lambda t: -f(t) if math.isfinite(f(t)) else 1e300, bounds=(-2.5, 2.5), method="bounded")
+    assert abs(brent.x - 0.8) < 0.01  # Brent alone: the lower maximum
+    assert maximize_1d(f, -2.5, 2.5, 1e-6) == pytest.approx(-1.6, abs=1e-5)
+    # a maximum on the support's edge is returned as the edge
+    assert maximize_1d(lambda t: t, -1.0, 1.0, 1e-6) == pytest.approx(1.0, abs=1e-5)

@@ -16,8 +16,9 @@ synchrotron curvature: with thousands of units the data fix ``theta`` far better
 pixel could (a per-pixel T_d or curvature beside the index is a ridge the tensor grid cannot
 resolve: docs/choices.md).
 
-Estimate: ``theta_hat`` maximizes ``ln p(theta | d)`` (bounded Brent on the support, to
-:data:`XATOL` of the prior width); its width ``sigma_theta`` comes from a parabola through
+Estimate: ``theta_hat`` maximizes ``ln p(theta | d)``: a scan of :data:`N_SCAN` points over the
+support brackets the highest maximum, then bounded Brent refines it to :data:`XATOL` of the prior
+width (:func:`maximize_1d`); its width ``sigma_theta`` comes from a parabola through
 ``theta_hat +- h`` with ``h`` first 1% of the prior width, then the parabola's own sigma (a second,
 scale-matched pass), and both widths are recorded.  The separation is the usual one at
 ``theta_hat``: a plug-in (empirical-Bayes) posterior whose neglected spread of ``theta`` is recorded
@@ -48,8 +49,36 @@ from fgbias.errors import ConfigError, NumericalError
 
 #: Brent's tolerance on theta, in units of the prior's sigma.
 XATOL = 1e-4
+#: Points of the scan over the prior's support that brackets the maximum before Brent.
+N_SCAN = 11
 #: Largest |ln p(theta_hat +- 2 sigma) - ln p(theta_hat) + 2| accepted (a Gaussian gives 0).
 LAPLACE_TOL = 0.5
+def maximize_1d(f, lo: float, hi: float, xatol: float, n_scan: int = N_SCAN) -> float:
+    """The maximum of ``f`` on ``[lo, hi]``: the best of ``n_scan`` evenly spaced points, then
+    bounded Brent between that point's neighbours (to ``xatol``).
+
+    Brent alone converges to whichever local maximum its first golden-section points fall
+    towards: on one Planck sky of test C it returned a curvature of +0.80 while the marginal
+    posterior's maximum is near -0.5 (docs/future_study.md), so the scan comes first.  Points
+    where ``f`` is not finite (unresolvable) count as far from the maximum.
+    """
+    xs = np.linspace(lo, hi, n_scan)
+    fs = np.array([f(float(x)) for x in xs])
+    if not np.any(np.isfinite(fs)):
+        return float(xs[n_scan // 2])
+    i = int(np.argmax(np.where(np.isfinite(fs), fs, -np.inf)))
+    a, b = float(xs[max(i - 1, 0)]), float(xs[min(i + 1, n_scan - 1)])
+
+    def objective(t: float) -> float:
+        v = f(t)
+        # a large finite value keeps Brent's arithmetic finite at an unresolvable point
+        return -v if math.isfinite(v) else 1e300
+
+    res = minimize_scalar(objective, bounds=(a, b), method="bounded", options={"xatol": xatol, "maxiter": 200})
+    # Brent returns an interior point; the scan's own best stands if it is higher (a maximum on an edge)
+    return float(res.x) if -res.fun >= fs[i] else float(xs[i])
+
+
 def with_value(model: ModelConfig, path: tuple[str, str], value: float) -> ModelConfig:
     """``model`` with the parameter at ``path`` fixed to ``value`` and no global parameters left."""
     comp = getattr(model, path[0]).model_copy(update={path[1]: float(value)})
@@ -119,14 +148,7 @@ def fit_global_params(model: ModelConfig, obs, grid=None) -> tuple[ModelConfig, 
                 cache[key] = float(np.sum(post.log_evidence)) + lp
         return cache[key]
 
-    def objective(t: float) -> float:
-        f = log_post(t)
-        # an unresolvable point is far from the maximum: a large finite value keeps Brent's arithmetic finite
-        return -f if math.isfinite(f) else 1e300
-
-    res = minimize_scalar(objective, bounds=(lo, hi), method="bounded",
-                          options={"xatol": XATOL * prior.sigma, "maxiter": 200})
-    t_hat = float(res.x)
+    t_hat = maximize_1d(log_post, lo, hi, XATOL * prior.sigma)
     f0 = log_post(t_hat)
     edge = 1e-3 * prior.sigma
     if not math.isfinite(f0) or t_hat - lo < edge or hi - t_hat < edge:
