@@ -141,6 +141,8 @@ class DustSim(_Strict):
         if self.model == "mbb_los":
             if self.los_sigma_t_k == 0 and self.los_sigma_beta == 0:
                 raise ValueError("mbb_los needs los_sigma_t_k or los_sigma_beta > 0 (otherwise it is mbb)")
+            # the d1 map's coldest pixel at Nside 64 (data/PROVENANCE.md); averaging to a lower
+            # Nside only raises it, so the check holds at every Nside
             t_min = 14.14 if self.temperature_k == "d1" else float(self.temperature_k)
             from numpy.polynomial.hermite_e import hermegauss
 
