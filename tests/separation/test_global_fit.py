@@ -78,6 +78,7 @@ def _sum_ln_z(model, obs, theta: float) -> float:
     return float(np.sum(E.run_exact(sm, E.UnitData.build(*unit_data(o, geom))).log_evidence))
 
 
+@pytest.mark.slow
 def test_global_fit_is_nearly_unbiased_and_its_width_is_its_scatter() -> None:
     """16 LiteBIRD skies at Nside 4 (the regime the fit is for: the curvature set by the data).
 
@@ -87,7 +88,8 @@ def test_global_fit_is_nearly_unbiased_and_its_width_is_its_scatter() -> None:
     misspecified at second order (at Planck noise and Nside 4 the offset is -0.016 +- 0.006, 0.7
     sigma_theta, flat or Jeffreys amplitudes alike).  So the test bounds the bias against the fit's
     own width, with the power to see one of a sigma_theta (SE 0.25 sigma_theta), and checks that
-    the width is the scatter."""
+    the width is the scatter.  Slow (about 100 s): outside CI; its fast guard is the brute-force
+    scan above, which fails on a wrong maximum, width or evidence."""
     from fgbias.study.paper import observed_case
 
     case = observed_case(get_case("Cc"), ("litebird",))

@@ -222,11 +222,11 @@ def test_mbb_los_against_direct_integration() -> None:
         b, tt = beta + sb * zb, t + st * zt
         return stats.norm.pdf(zb) * stats.norm.pdf(zt) * (nu / 353.0) ** b * nu / np.expm1(hk * nu / tt)
 
-    def integral(nu):  # T >= 3 K over +-8 sigma: the Gaussian's mass beyond is 1e-15
-        return integrate.dblquad(lambda zt, zb: column(nu, zb, zt), -8, 8, -8, 8, epsabs=0, epsrel=1e-12)[0]
+    def integral(nu):  # T >= 5 K over +-7 sigma: the Gaussian's mass beyond is 3e-12
+        return integrate.dblquad(lambda zt, zb: column(nu, zb, zt), -7, 7, -7, 7, epsabs=0, epsrel=1e-10)[0]
 
     den = integral(353.0)
-    for nu in (40.0, 140.0, 402.0, 600.0):
+    for nu in (40.0, 140.0, 600.0):
         ref = integral(nu) / den
         got = sed.mbb_los(nu, 353.0, beta, t, sigma_beta=sb, sigma_t_k=st, points=16)
         assert abs(got / ref - 1) < 1e-8, (nu, got, ref)

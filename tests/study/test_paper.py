@@ -86,11 +86,14 @@ def test_quick_end_to_end(quick_run):
         assert (out / name).is_file()
     figs = sorted(p.name for p in (out / "figures").glob("*.png"))
     # the paper's Figs. 1-7 (the four r groups, beta_s maps, two frequency figures) and the model
-    # comparison of the cases that share their baseline's sky (not F3: its extra channels are other data)
+    # comparison: the cases that share their baseline's sky, and (same_noise, chi2 only) those on
+    # another sky with the same channels (not F3: its extra channels are other data)
     assert len(figs) == 8 and "model_comparison.png" in figs, figs
     cmp = json.loads((out / "comparison.json").read_text())
-    assert {(q["x"], q["y"]) for q in cmp} == {("F", "2"), ("G", "2"), ("F2", "2"), ("G2", "2"),
-                                               ("F4", "2"), ("H", "1"), ("I", "1"), ("H4", "1")}
+    assert {(q["x"], q["y"], q["kind"]) for q in cmp} == {
+        *((x, y, "baseline") for x, y in (("F", "2"), ("G", "2"), ("F2", "2"), ("G2", "2"), ("F4", "2"),
+                                          ("H", "1"), ("I", "1"), ("H4", "1"))),
+        *((x, "1", "same_noise") for x in ("A", "B", "C", "D", "E"))}
     html = (out / "report.html").read_text()
     assert html.count("data:image/png;base64,") == len(figs)
     # each case's intermediate products in its own folder

@@ -424,9 +424,11 @@ def comparison_pairs(cfg, cases: dict) -> list[tuple[str, str, str]]:
     # a case on another sky than its baseline's (a wrong SED, an extra component) has no matched
     # fit of its own sky; its baseline, the matched fit of the same CMB and noise, gives the chi2
     # that the mismatch costs (an oracle number: an analyst has no such fit), never an evidence
+    # (only with the same channels: F3's extra bands are other data, and its chi2 counts more of them)
     for cid, case in cases.items():
         base = case.baseline
-        if base in cases and cases[base].simulation != case.simulation:
+        if (base in cases and cases[base].simulation != case.simulation
+                and cases[base].simulation.instrument == case.simulation.instrument):
             out.append((cid, base, "same_noise"))
     for pair in cfg.compare:
         x, y = pair.split(":")
