@@ -128,8 +128,12 @@ def fit_global_params(model: ModelConfig, obs, grid=None) -> tuple[ModelConfig, 
 
     log_norm = math.log(prior.sigma * math.sqrt(2 * math.pi)) + math.log(
         ndtr((hi - prior.mean) / prior.sigma) - ndtr((lo - prior.mean) / prior.sigma))
+
+    def log_prior(theta: float) -> float:
+        return -0.5 * ((theta - prior.mean) / prior.sigma) ** 2 - log_norm
+
     base = with_value(model, path, prior.mean)
-    sm0, o = build_model(base, obs)
+    _, o = build_model(base, obs)
     geom = make_geometry(o.nside, base.nside_beta, base.qu_common)
     data = E.UnitData.build(*unit_data(o, geom))
     cache: dict[float, float] = {}
@@ -144,8 +148,7 @@ def fit_global_params(model: ModelConfig, obs, grid=None) -> tuple[ModelConfig, 
                 failed_evals.append(key)
                 cache[key] = -math.inf
             else:
-                lp = -0.5 * ((theta - prior.mean) / prior.sigma) ** 2 - log_norm
-                cache[key] = float(np.sum(post.log_evidence)) + lp
+                cache[key] = float(np.sum(post.log_evidence)) + log_prior(theta)
         return cache[key]
 
     t_hat = maximize_1d(log_post, lo, hi, XATOL * prior.sigma)
@@ -173,8 +176,7 @@ def fit_global_params(model: ModelConfig, obs, grid=None) -> tuple[ModelConfig, 
         raise NumericalError(f"global {name}: its marginal posterior is not Gaussian at 2 sigma "
                              f"(ln p off the parabola by {worst:.2f}, tolerance {LAPLACE_TOL}); "
                              f"a plug-in at {t_hat:.6g} would misstate the fit")
-    lp_hat = -0.5 * ((t_hat - prior.mean) / prior.sigma) ** 2 - log_norm
-    offset = lp_hat + 0.5 * math.log(2 * math.pi * s2 * s2)
+    offset = log_prior(t_hat) + 0.5 * math.log(2 * math.pi * s2 * s2)
     info = {
         "method": "marginal posterior maximum of one sky-wide parameter (plug-in; Laplace evidence)",
         "parameter": name, "theta_hat": t_hat, "sigma_theta": s2, "sigma_theta_first_pass": s1,

@@ -446,6 +446,12 @@ def aggregate(cfg: StudyConfig, cells: list[CellTasks], results: dict) -> list[d
     return rows
 
 
+def _r_decimals(rows: list[dict]) -> int:
+    """Decimals of the r columns: at least 3, and two significant digits of the smallest sigma."""
+    sig = [r["r_sigma"] for r in rows if r.get("r_sigma")]
+    return max(3, 1 - math.floor(math.log10(min(sig)))) if sig and min(sig) > 0 else 3
+
+
 def _tau_cells(ref: dict | None) -> tuple[str, str]:
     """The tau value and bias cells of a row: a bound where the posterior is not contained in the
     shipped spectra's tau range (the edge is the grid's, not the data's)."""
@@ -489,8 +495,7 @@ def mission_table_markdown(rows: list[dict], requirement: float = DELTA_R_REQUIR
     by = {(r["case"], r["r_input"]): r for r in rows}
     ids = list(dict.fromkeys(r["case"] for r in rows))
     r_ins = sorted({r["r_input"] for r in rows})
-    sig = [r["r_sigma"] for r in rows if r.get("r_sigma")]
-    dec = max(3, 1 - math.floor(math.log10(min(sig)))) if sig and min(sig) > 0 else 3
+    dec = _r_decimals(rows)
 
     def rr(v: float) -> str:
         return f"{v:.{dec}f}"
@@ -543,8 +548,7 @@ def table_markdown(rows: list[dict]) -> str:
     # the paper's columns are r_in = 0 and 0.1; a study at other inputs (0.001 for LiteBIRD) shows
     # its largest nonzero input in the second
     r_hi = max((r["r_input"] for r in rows if r["r_input"] > 0), default=0.1)
-    sig = [r["r_sigma"] for r in rows if r.get("r_sigma")]
-    dec = max(3, 1 - math.floor(math.log10(min(sig)))) if sig and min(sig) > 0 else 3
+    dec = _r_decimals(rows)
 
     def rr(v: float) -> str:
         return f"{v:.{dec}f}"
