@@ -299,14 +299,31 @@ class ModelConfig(_Strict):
     global_params: list[str] = Field(
         [], description="parameters with one sky-wide value, <component>_<parameter> (e.g. dust_temperature_k), "
         "fitted by their marginal posterior before the separation; at most one")
+    # issue 22, items 3 and 6: the same parameter with one value per region (HEALPix pixels at this
+    # Nside, each fitted by the marginal posterior of its own units), as Fuskeland et al. 2023 fit
+    # T_d on patches; regions hold whole parameter patches (global_nside <= nside_beta)
+    global_nside: int | None = Field(
+        None, description="Nside of the regions of the global parameter, one value per region "
+        "(default: one value for the whole sky; 1 gives 12 regions)")
 
     @field_validator("nside_beta")
     @classmethod
     def _nside_beta(cls, v: int | None) -> int | None:
         return None if v is None else _check_nside(v, 1, 64, "nside_beta")
 
+    @field_validator("global_nside")
+    @classmethod
+    def _global_nside(cls, v: int | None) -> int | None:
+        return None if v is None else _check_nside(v, 1, 64, "global_nside")
+
     @model_validator(mode="after")
     def _global(self) -> "ModelConfig":
+        if self.global_nside is not None:
+            if not self.global_params:
+                raise ValueError("global_nside needs a parameter in global_params")
+            if self.nside_beta is not None and self.global_nside > self.nside_beta:
+                raise ValueError(f"global_nside {self.global_nside} is above nside_beta {self.nside_beta}: "
+                                 f"a region must hold whole patches")
         if self.global_params:
             if self.index_prior == "empirical_bayes":
                 raise ValueError("global_params and index_prior = 'empirical_bayes' do not combine: "
@@ -420,7 +437,8 @@ def describe_model(model: ModelConfig) -> str:
     if model.index_prior != "fixed":
         parts.append("index priors learned (empirical Bayes)")
     if model.global_params:
-        parts.append(f"one sky-wide {', '.join(model.global_params)} fitted")
+        where = "sky-wide" if model.global_nside is None else f"per Nside-{model.global_nside} region"
+        parts.append(f"one {where} {', '.join(model.global_params)} fitted")
     if model.amplitude_prior != "auto":
         parts.append(f"{model.amplitude_prior} amplitude prior")
     return "; ".join(parts)
@@ -502,7 +520,7 @@ EXTRA_CASES = ["F5", "G5", "H5", "I5"]
 #: The future-mission study's cases beyond Table 1 (issue 22; ``fgbias paper --study future``):
 #: milder curvature, d1-like varying dust, a line-of-sight superposition, and the paper's fitted
 #: extensions (one sky-wide curvature or dust temperature).
-FUTURE_CASES = ["C1", "Cc", "C1c", "V", "VT", "L", "BT"]
+FUTURE_CASES = ["C1", "Cc", "C1c", "V", "VT", "VT2", "L", "BT"]
 
 
 def case_ids() -> list[str]:

@@ -3,7 +3,7 @@
 References:
 * a brute-force scan of ``ln p(theta) + sum_u ln Z_u(theta)`` on a dense grid, each point an exact
   run written out here, integrated by the trapezoid rule: its maximum, its width and its integral
-  (the model's evidence) against the fit's ``theta_hat``, ``sigma_theta`` and Laplace offset;
+  (the model's evidence) against the fit's ``theta_hat``, ``sigma_theta`` and evidence offset;
 * a Monte-Carlo ensemble of skies: ``theta_hat`` against the simulation's value (its bias bounded
   against its own width; see the test for why not zero) and its scatter against ``sigma_theta``.
 
@@ -67,7 +67,7 @@ def test_global_fit_against_a_brute_force_scan() -> None:
     assert abs(mean - t) < 0.05 * s
     assert sd == pytest.approx(s, rel=0.03)
     ln_integral = math.log(z) + f.max()
-    # the model's evidence: the per-unit sum at theta_hat plus the Laplace offset, against the scan
+    # the model's evidence: the per-unit sum at theta_hat plus the offset, against the scan
     assert _sum_ln_z(model, obs, t) + info["log_evidence_offset"] == pytest.approx(ln_integral, abs=0.01)
     assert info["log_posterior_max"] == pytest.approx(_log_post(model, obs, t), abs=1e-9 * abs(ln_integral))
 
@@ -146,3 +146,134 @@ def test_maximize_1d_finds_the_highest_of_two_maxima() -> None:
     assert maximize_1d(f, -2.5, 2.5, 1e-6) == pytest.approx(-1.6, abs=1e-5)
     # a maximum on the support's edge is returned as the edge
     assert maximize_1d(lambda t: t, -1.0, 1.0, 1e-6) == pytest.approx(1.0, abs=1e-5)
+
+
+# --------------------------------------------------------------------------- one value per region
+def _regional_model(nside_region: int = 1):
+    return _model().model_copy(update={"global_nside": nside_region})
+
+
+def _litebird_sky(k: int):
+    from fgbias.study.paper import observed_case
+
+    return simulate(observed_case(get_case("Cc"), ("litebird",)), 0.0, k, nside=NSIDE).observation
+
+
+def _region_units(obs, nside_region: int) -> np.ndarray:
+    """Region (RING at nside_region) of each per-pixel unit, from the pixel centres (independent of
+    the NESTED parent arithmetic of global_fit.region_of_units)."""
+    import healpy as hp
+
+    pix = np.tile(np.arange(12 * obs.nside**2), 2)  # units: Q of every pixel, then U
+    theta, phi = hp.pix2ang(obs.nside, pix)
+    return hp.ang2pix(nside_region, theta, phi)
+
+
+@pytest.fixture(scope="module")
+def regional():
+    """One LiteBIRD sky separated with the curvature fitted per Nside-1 region (12 regions)."""
+    from fgbias.separation import separate
+
+    model, obs = _regional_model(1), _litebird_sky(0)
+    return model, obs, separate(obs, model, n_samples=8, seed=3)
+
+
+def test_regional_fit_against_per_region_brute_force_scans(regional) -> None:
+    """global_nside = 1 (12 regions), LiteBIRD channels: two regions' maximum and width against a
+    scan of ln p(theta) + the region's summed exact evidences (full-sky exact runs, the region's
+    units picked by pixel centre), and the regions' pulls against the sky's curvature."""
+    from scipy.stats import truncnorm
+
+    model, obs, res = regional
+    info = res.diagnostics["global_params"]
+    fits = {f["region"]: f for f in info["regions"]}
+    region = _region_units(obs, 1)
+    assert sorted(fits) == list(range(12)) and all(f["units"] == int(np.sum(region == k)) for k, f in fits.items())
+    p = model.synchrotron.curvature
+    a, b = (p.support[0] - p.mean) / p.sigma, (p.support[1] - p.mean) / p.sigma
+    for k in (0, 7):  # a northern polar and a southern equatorial region
+        t, s = fits[k]["theta_hat"], fits[k]["sigma_theta"]
+        grid = t + s * np.linspace(-5, 5, 17)
+        f = []
+        for x in grid:
+            sm, o = build_model(with_value(model, ("synchrotron", "curvature"), x), obs)
+            lz = E.run_exact(sm, E.UnitData.build(*unit_data(o, make_geometry(o.nside, None, False)))).log_evidence
+            f.append(float(np.sum(lz[region == k])) + truncnorm.logpdf(x, a, b, loc=p.mean, scale=p.sigma))
+        f = np.array(f)
+        w = np.exp(f - f.max())
+        mean = np.trapezoid(w * grid, grid) / np.trapezoid(w, grid)
+        sd = math.sqrt(np.trapezoid(w * (grid - mean) ** 2, grid) / np.trapezoid(w, grid))
+        assert abs(mean - t) < 0.05 * s, (k, mean, t, s)
+        assert sd == pytest.approx(s, rel=0.05)
+        # the region's evidence: its units' sum at theta_hat plus its offset, against the scan's integral
+        ln_integral = math.log(np.trapezoid(w, grid)) + f.max()
+        at_t = f[8] - truncnorm.logpdf(t, a, b, loc=p.mean, scale=p.sigma)
+        assert at_t + fits[k]["log_evidence_offset"] == pytest.approx(ln_integral, abs=0.01)
+    # the summed offsets are the model's evidence offset
+    assert info["log_evidence_offset"] == pytest.approx(sum(f["log_evidence_offset"] for f in fits.values()), rel=1e-12)
+    # the regions measure the sky's one curvature: pulls of 12 regions (their mean within ~3 SE
+    # of zero; the sky-wide bias is 0.5 sigma_theta, here 0.15 of a region's sigma)
+    pulls = np.array([(f["theta_hat"] - TRUE_C) / f["sigma_theta"] for f in fits.values()])
+    assert abs(pulls.mean()) < 3 / math.sqrt(12), pulls
+    assert 0.5 < np.sqrt(np.mean(pulls**2)) < 1.6, pulls
+
+
+def test_regional_separation_is_each_region_separated_with_its_own_value(regional) -> None:
+    """The separation with a value per region equals, on each region's pixels, the full-sky
+    separation with that region's value fixed (mean, covariance, chi2, evidence, index maps and
+    the response hand-off), and its evidence total adds the regions' offsets."""
+    from fgbias.separation import separate
+
+    model, obs, res = regional
+    g = res.diagnostics["global_params"]
+    assert res.posterior is None and res.unit_data is None
+    region = _region_units(obs, 1)
+    npix = 12 * NSIDE**2
+    for f in (g["regions"][0], g["regions"][7]):
+        k = f["region"]
+        ref = separate(obs, with_value(model, ("synchrotron", "curvature"), f["theta_hat"]), n_samples=0)
+        units = np.flatnonzero(region == k)
+        pix = units[units < npix]
+        np.testing.assert_allclose(res.cmb.mean[:, pix], ref.cmb.mean[:, pix], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(res.cmb.covariance.variance[:, pix], ref.cmb.covariance.variance[:, pix],
+                                   rtol=1e-12)
+        np.testing.assert_allclose(res.log_evidence[units], ref.log_evidence[units], rtol=1e-12)
+        np.testing.assert_allclose(res.chi2[units], ref.chi2[units], rtol=1e-12)
+        for name in res.beta_mean:
+            np.testing.assert_allclose(res.beta_mean[name][..., pix], ref.beta_mean[name][..., pix], rtol=1e-12)
+        hr, hf = res.handoff_covariances["response"], ref.handoff_covariances["response"]
+        np.testing.assert_allclose(hr.variance[:, pix], hf.variance[:, pix], rtol=1e-12)
+    # the draws: each region's CMB amplitudes from its own model, so their mean is the posterior
+    # mean within the 8 draws' Monte-Carlo error in every pixel (one model for all regions would
+    # put the CMB tens of sigma off in the others at LiteBIRD noise)
+    cmb = res.samples.cmb.astype(np.float64)[0]  # (8, 2, npix)
+    z = (cmb.mean(axis=0) - res.cmb.mean) / np.sqrt(res.cmb.covariance.variance / cmb.shape[0])
+    assert 0.7 < math.sqrt(np.mean(z**2)) < 1.3 and abs(np.mean(z)) < 0.2, (np.sqrt(np.mean(z**2)), np.mean(z))
+    summ = res.summary()
+    assert summ["log_evidence"]["total"] == pytest.approx(float(np.sum(res.log_evidence)) + g["log_evidence_offset"],
+                                                          rel=1e-12)
+    curv = next(c for c in summ["model"]["components"] if c["name"] == "synchrotron")["parameters"]["curvature"]
+    assert curv["fixed"] == [f["theta_hat"] for f in g["regions"]]
+
+
+def test_regional_fit_refusals() -> None:
+    from pydantic import ValidationError
+
+    from fgbias.separation import separate
+
+    m = _model()
+    with pytest.raises(ValidationError, match="global_nside needs a parameter"):
+        type(m).model_validate({**m.model_dump(), "global_params": [], "global_nside": 1})
+    with pytest.raises(ValidationError, match="above nside_beta"):
+        type(m).model_validate({**m.model_dump(), "global_nside": 4, "nside_beta": 2})
+    with pytest.raises(ValidationError, match="global_nside"):
+        type(m).model_validate({**m.model_dump(), "global_nside": 3})
+    with pytest.raises(ConfigError, match="exact sampler"):
+        separate(_sky(0), _regional_model(1), sampler="gibbs")
+    with pytest.raises(ConfigError, match="fit_global_regions"):
+        fit_global_params(_regional_model(1), _sky(0))
+    # regions finer than the map's own pixels (global_nside 8 on an Nside-4 map): before any exact run
+    from fgbias.separation.global_fit import fit_global_regions
+
+    with pytest.raises(ConfigError, match="above the parameters' Nside"):
+        fit_global_regions(_regional_model(8), _sky(0))

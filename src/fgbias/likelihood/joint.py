@@ -393,7 +393,8 @@ def build_problem(sm, data, post, geom, pixels: np.ndarray, tau: float = 0.1, lm
     from fgbias.spectra import scalar_tensor
 
     if post is None:
-        raise FgbiasError("the joint posterior needs the exact sampler's grids (at most 3 free parameters per unit)")
+        raise FgbiasError("the joint posterior needs the exact sampler's grids of one model (at most 3 free "
+                          "parameters per unit, no global parameter per region)")
     npix = geom.npix
     k = pixels.size
     where = np.full(2 * npix, -1, dtype=np.int64)
@@ -433,7 +434,8 @@ def problem_from_separation(result, mask: np.ndarray | None = None, tau: float =
     if mk is None:
         raise FgbiasError("the joint posterior needs a mask (the likelihood's unmasked pixels)")
     if result.posterior is None or result.unit_data is None:
-        raise FgbiasError("the joint posterior needs the exact sampler's grids (at most 3 free parameters per unit)")
+        raise FgbiasError("the joint posterior needs the exact sampler's grids of one model (at most 3 free "
+                          "parameters per unit, no global parameter per region)")
     pixels = np.flatnonzero(np.asarray(mk, dtype=float) > 0.5)
     return build_problem(result.model, result.unit_data, result.posterior, result.geometry, pixels, tau,
                          a_lens=a_lens)

@@ -650,6 +650,40 @@ def run_exact(sm: SeparationModel, data: UnitData, settings: GridSettings | None
                          timings={"grid_s": time.perf_counter() - t0}, **cat)
 
 
+def merge_posteriors(parts: list[tuple[np.ndarray, UnitPosterior]], n_units: int) -> UnitPosterior:
+    """One :class:`UnitPosterior` of ``n_units`` units from posteriors of disjoint subsets.
+
+    ``parts`` pairs each subset's unit indices (into the merged order) with its posterior, as
+    when a parameter fitted per region (:mod:`fgbias.separation.global_fit`) gives each region
+    its own model.  Per-unit arrays are scattered, grids re-indexed and grouped by size again,
+    failures re-keyed; node counts and grid times add up.
+    """
+    if len(parts) == 1 and np.array_equal(parts[0][0], np.arange(n_units)):
+        return parts[0][1]
+    first = parts[0][1]
+    keys = ("levels", "doublings", "log_evidence", "chi2_mean", "beta_mean", "beta_cov", "cmb_mean", "cmb_cov",
+            "check", "mode_gap", "retried")
+    out = {}
+    for k in keys:
+        ref = getattr(first, k)
+        arr = np.empty((n_units,) + ref.shape[1:], dtype=ref.dtype)
+        for idx, post in parts:
+            arr[idx] = getattr(post, k)
+        out[k] = arr
+    groups: dict = {}
+    for idx, post in parts:
+        for g in post.grids:
+            groups.setdefault(g.lnp.shape[1:], []).append(GridGroup(idx[g.index], g.lo, g.hi, g.lnp))
+    grids = []
+    for _, gs in sorted(groups.items()):
+        grids.append(GridGroup(np.concatenate([g.index for g in gs]), np.concatenate([g.lo for g in gs]),
+                               np.concatenate([g.hi for g in gs]), np.concatenate([g.lnp for g in gs])))
+    failed = {int(idx[k]): why for idx, post in parts for k, why in post.failed.items()}
+    return UnitPosterior(grids=grids, n_nodes=sum(p.n_nodes for _, p in parts), settings=first.settings,
+                         failed=failed, timings={"grid_s": sum(p.timings.get("grid_s", 0.0) for _, p in parts)},
+                         **out)
+
+
 def draw_amplitudes(sm: SeparationModel, data: UnitData, theta: np.ndarray, rng: np.random.Generator,
                     chunk: int | None = None) -> tuple[list[np.ndarray], np.ndarray]:
     """Amplitudes from ``a | beta, d`` at parameters ``theta`` (U, S, D).

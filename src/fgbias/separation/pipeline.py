@@ -173,6 +173,22 @@ def near_bound(sm: SeparationModel, geom: Geometry, beta_mean: np.ndarray) -> di
                                      f"support bound"}
 
 
+def _draw_by_region(parts: list, posts: list, data: E.UnitData, n_samples: int, rng: np.random.Generator):
+    """:func:`fgbias.separation.exact.draw_exact` per region (its own model), scattered to all units."""
+    u = data.n_units
+    theta = amps = chi2 = None
+    for (idx, sm_r), post in zip(parts, posts):
+        t, a, c = E.draw_exact(sm_r, data.take(idx), post, n_samples, rng)
+        if theta is None:
+            theta = np.empty((u,) + t.shape[1:])
+            amps = [np.empty((u,) + x.shape[1:]) for x in a]
+            chi2 = np.empty((u,) + c.shape[1:])
+        theta[idx], chi2[idx] = t, c
+        for full, x in zip(amps, a):
+            full[idx] = x
+    return theta, amps, chi2
+
+
 def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_samples: int = 1000, seed: int = 0,
              n_chains: int = 4, burn_in: int | None = None, progress: bool = False,
              grid: E.GridSettings | None = None, reference_sky: np.ndarray | None = None,
@@ -230,17 +246,26 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
         model, learned = learn_index_prior(model, obs, grid)
         learned["wall_s"] = time.perf_counter() - t_start
     fitted = None
+    regions = None
     if isinstance(model, ModelConfig) and model.global_params:
-        # issue 22, item 3: a sky-wide parameter (T_d, a curvature) fitted to all units first
-        from fgbias.separation.global_fit import fit_global_params
+        # issue 22, item 3: a sky-wide parameter (T_d, a curvature) fitted to all units first, or
+        # one value per region (global_nside), each region then separated with its own model
+        from fgbias.separation.global_fit import fit_global_regions
 
+        if model.global_nside is not None and sampler != "exact":
+            raise ConfigError(f"a global parameter per region (global_nside) needs the exact sampler, not {sampler!r}")
         t0 = time.perf_counter()
-        model, fitted = fit_global_params(model, obs, grid)
+        regions, fitted = fit_global_regions(model, obs, grid)
+        model = regions[0][1]
         fitted["wall_s"] = time.perf_counter() - t0
     sm, obs_sel = build_model(model, obs, sampler)
     geom = make_geometry(obs_sel.nside, model.nside_beta, model.qu_common)
     d, w = unit_data(obs_sel, geom)
     data = E.UnitData.build(d, w)
+    # (units, model) per region; one part, all units, without regions
+    parts = ([(np.arange(geom.n_units), sm)] if regions is None or len(regions) == 1
+             else [(idx, build_model(m, obs, sampler)[0]) for idx, m in regions])
+    regional = len(parts) > 1
     t_setup = time.perf_counter() - t_start
     timings = {"setup_s": t_setup}
     diagnostics: dict = {}
@@ -257,7 +282,9 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
     post = None
     if sampler == "exact" or sm.n_dim <= MAX_EXACT_DIM:
         t0 = time.perf_counter()
-        post = E.run_exact(sm, data, grid, strict=False)
+        region_posts = [E.run_exact(sm_r, data if not regional else data.take(idx), grid, strict=False)
+                        for idx, sm_r in parts]
+        post = E.merge_posteriors([(idx, p) for (idx, _), p in zip(parts, region_posts)], geom.n_units)
         if post.failed:
             err = NumericalError(unresolved_message(geom, post.failed))
             # the fit's chi^2 per datum, for the caller to tell a units problem (data 1e6 x too
@@ -285,7 +312,10 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
         if n_samples > 0:
             t0 = time.perf_counter()
             rng = stream(seed, "separation", 0)
-            theta, amps, chi2s = E.draw_exact(sm, data, post, int(n_samples), rng)
+            if not regional:
+                theta, amps, chi2s = E.draw_exact(sm, data, post, int(n_samples), rng)
+            else:
+                theta, amps, chi2s = _draw_by_region(parts, region_posts, data, int(n_samples), rng)
             # (U, S, ...) -> (1 chain, S, U, ...)
             samples = _samples(sm, geom, "exact", np.moveaxis(theta, 1, 0)[None], np.moveaxis(amps[-1], 1, 0)[None],
                                np.moveaxis(chi2s, 1, 0)[None])
@@ -341,9 +371,16 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
         if (post is None and h.needs_exact) or (ref_units is None and h.needs_reference_sky):
             diagnostics.setdefault("handoffs_skipped", []).append(name)
             continue
-        ctx = HandoffContext(stream(seed, "handoff", 0, name), ref_units, sim_draws)
         try:
-            handoff_cov[name] = _covariance(geom, h.compute(sm, data, post, ctx))
+            if not regional:
+                cov = h.compute(sm, data, post, HandoffContext(stream(seed, "handoff", 0, name), ref_units, sim_draws))
+            else:
+                cov = np.empty_like(post.cmb_cov)
+                for k, (idx, sm_r) in enumerate(parts):
+                    ctx = HandoffContext(stream(seed, "handoff", 0, name, k),
+                                         None if ref_units is None else ref_units[idx], sim_draws)
+                    cov[idx] = h.compute(sm_r, data.take(idx), region_posts[k], ctx)
+            handoff_cov[name] = _covariance(geom, cov)
         except E.UnresolvedUnits as exc:  # a simulated separation of response_sim
             raise NumericalError(f"hand-off {name}: " + unresolved_message(geom, exc.failed)) from None
     timings["handoffs_s"] = time.perf_counter() - t0
@@ -354,5 +391,7 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
     return SeparationResult(cmb=product, beta_mean=bm, beta_std=bs, param_units=units, chi2=chi2, log_evidence=log_z,
                             n_data_per_unit=len(sm.channel_names) * geom.n_elem, geometry=geom, model=sm,
                             samples=samples, sampler=sampler, seed=int(seed), diagnostics=diagnostics,
-                            timings=timings, grid=grid_info, settings=settings, posterior=post, unit_data=data,
+                            timings=timings, grid=grid_info, settings=settings,
+                            # one model per region: no single (model, grids) pair to reuse (cdf, joint)
+                            posterior=None if regional else post, unit_data=None if regional else data,
                             handoff_covariances=handoff_cov)

@@ -152,7 +152,8 @@ class SeparationResult:
         from fgbias.separation.exact import cmb_cdf
 
         if self.posterior is None:
-            raise ValueError("no exact posterior in this result (more than 3 free parameters per unit)")
+            raise ValueError("no exact posterior in this result (more than 3 free parameters per unit, or a "
+                             "global parameter fitted per region: one model per region)")
         geom = self.geometry
         x = np.asarray(values, dtype=float).reshape(-1)[geom.elem_index]
         out = np.empty(2 * geom.npix)
@@ -173,6 +174,19 @@ class SeparationResult:
     def _global_offset(self) -> float:
         return float(self.diagnostics.get("global_params", {}).get("log_evidence_offset", 0.0))
 
+    def _model_description(self) -> dict:
+        """The model's description; a global parameter fitted per region is listed with its values."""
+        out = self.model.describe()
+        g = self.diagnostics.get("global_params", {})
+        if g.get("regions"):
+            for c in out["components"]:
+                for key, v in c["parameters"].items():
+                    if f"{c['name']}_{key}" == g["parameter"]:
+                        v["fixed"] = [f["theta_hat"] for f in g["regions"]]
+                        v["fixed_in"] = f"regions {[f['region'] for f in g['regions']]} (RING, Nside {g['global_nside']})"
+            out["summary"] += f"; one {g['parameter']} per Nside-{g['global_nside']} region fitted"
+        return out
+
     def summary(self) -> dict:
         """The content of ``separation.json`` (without provenance and caller extras)."""
         lz = self.log_evidence
@@ -180,7 +194,7 @@ class SeparationResult:
             "sampler": self.sampler,
             "seed": self.seed,
             "settings": self.settings,
-            "model": self.model.describe(),
+            "model": self._model_description(),
             "geometry": {"nside": self.geometry.nside, "nside_beta": self.geometry.nside_beta,
                          "qu_common": self.geometry.qu_common, "n_units": self.geometry.n_units,
                          "elements_per_unit": self.geometry.n_elem, "covariance_kind": self.cmb.covariance.kind},
@@ -197,12 +211,12 @@ class SeparationResult:
                                  f"the {self.model.amplitude_prior.name} amplitude prior (density |A^T N^-1 A|^(1/2) "
                                  f"per element; comparable only with the same amplitude prior)") +
                              ", spectral prior normalized over its bounds, Gaussian noise normalization included",
-                             # a sky-wide parameter's Laplace integral (fgbias.separation.global_fit) is
+                             # a sky-wide (or per-region) parameter's integral (fgbias.separation.global_fit) is
                              # not in the per-unit maps, which are conditional on its fitted value
                              "total": (float(np.sum(lz)) + self._global_offset) if np.all(np.isfinite(lz)) else None,
                              "global_offset": self._global_offset,
                              "method": self.diagnostics.get("log_evidence_method", "quadrature") + (
-                                 "; plus the Laplace integral over the global parameter" if self._global_offset else "")},
+                                 "; plus the integral over the global parameter" if self._global_offset else "")},
             "handoffs": {name: {"file": covariance_filename(name), "summary": _handoff_summary(name)}
                          for name in ("marginal", *self.handoff_covariances)},
             "timings_s": self.timings,
