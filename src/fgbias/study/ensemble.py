@@ -303,9 +303,12 @@ def ensemble_markdown(stats: list[dict]) -> str:
     if with_res:
         lines += ["", "Coherent residual: the ensemble mean of m - CMB (the map error every realization shares), its "
                   "chi² against N/N_real, and the ML r shift it predicts to first order (fgbias.likelihood.residual; "
-                  "± jackknife), beside the measured bias of the ML r:", "",
+                  "± jackknife), beside the measured bias of the ML r; then the same residual's shift and the Fisher "
+                  "σ(r) in the harmonic f_sky approximation of fgbuster-style forecasts (fgbias.likelihood.harmonic: "
+                  "pseudo-spectra / f_sky, white noise at the mean variance), each over the pixel likelihood's:", "",
                   "| case | r_in | hand-off | N | rms (uK) | χ²/dof | p | predicted Δr_ML ± SE | measured r_ML − r_in ± SE "
-                  "| predicted / σ |", "|---|---|---|---|---|---|---|---|---|---|"]
+                  "| predicted / σ | harmonic Δr | harmonic / pixel Δr | harmonic / pixel Fisher σ(r) |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for s in with_res:
             q = s["residual"]
             # shifts far below sigma: two significant digits each, whatever their size
@@ -313,8 +316,17 @@ def ensemble_markdown(stats: list[dict]) -> str:
             lines.append(f"| {s['case']} | {s['r_input']:g} | {_handoff(s)} | {q['realizations']} | {q['rms_uK']:.4f} "
                          f"| {q['chi2_per_dof']:.3f} | {q['p_value']:.1e} | {q['delta_r']:+.2e} ± {se} "
                          f"| {s['r_ml'] - s['r_input']:+.2e} ± {_f(s['r_ml_se'], '{:.1e}')} "
-                         f"| {q['delta_r'] / s['sigma_mean']:+.2f} |")
+                         f"| {q['delta_r'] / s['sigma_mean']:+.2f} | {_harmonic_cells(q)} |")
     return "\n".join(lines) + "\n"
+
+
+def _harmonic_cells(q: dict) -> str:
+    """The harmonic approximation's Δr, and its ratios to the pixel likelihood's Δr and Fisher σ(r)."""
+    h = q.get("harmonic")
+    if not h:
+        return "— | — | —"
+    ratio = f"{h['delta_r'] / q['delta_r']:.2f}" if q["delta_r"] else "—"
+    return f"{h['delta_r']:+.2e} | {ratio} | {h['sigma_r'] / q['fisher_sigma_r']:.3f}"
 
 
 # --------------------------------------------------------------------------- paired mitigations

@@ -265,7 +265,9 @@ def residual_task(params: dict, inputs: dict[str, Path], workdir: Path) -> dict:
     sim_1, sep_1, ...``); params ``r`` (the input r), ``tau``, ``noise`` (the hand-off whose
     covariance the likelihood uses).  Writes ``residual/residual_mean.fits``: the ensemble mean of
     the posterior-mean CMB map less the input CMB (Q, U in uK_CMB), and returns
-    :func:`fgbias.likelihood.residual.residual_r_shift`'s summary.
+    :func:`fgbias.likelihood.residual.residual_r_shift`'s summary, with the same residual's shift
+    and the Fisher error in the harmonic approximation under ``harmonic``
+    (:func:`fgbias.likelihood.harmonic.harmonic_r_shift`).
     """
     from fgbias.errors import FgbiasError
     from fgbias.io import read_map, write_map
@@ -295,4 +297,13 @@ def residual_task(params: dict, inputs: dict[str, Path], workdir: Path) -> dict:
     out.mkdir()
     write_map(out / "residual_mean.fits", res.mean(axis=0), MAP_UNIT,
               extra={"NREAL": len(residuals), "RINPUT": float(params["r"]), "CONTENT": "mean of m - CMB_in"})
-    return residual_r_shift(res, covs, mask, r=params["r"], tau=params.get("tau", 0.1), a_lens=a_lens)
+    out_d = residual_r_shift(res, covs, mask, r=params["r"], tau=params.get("tau", 0.1), a_lens=a_lens)
+    # the same residual in the harmonic (f_sky) approximation, where fgbuster-style forecasts live
+    from fgbias.likelihood.harmonic import harmonic_r_shift
+    from fgbias.likelihood.residual import mean_covariance
+
+    keep = mask > 0.5
+    noise_var = float(np.mean(mean_covariance(covs).variance[:, keep]))
+    out_d["harmonic"] = harmonic_r_shift(res.mean(axis=0), noise_var, mask, r=params["r"], n_real=len(residuals),
+                                         tau=params.get("tau", 0.1), a_lens=a_lens)
+    return out_d
