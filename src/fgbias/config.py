@@ -27,6 +27,11 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+#: The keys a component's spectral parameters may have (a float: fixed; a Prior: free), in model
+#: order within a component; global parameters and the hierarchical fit walk these.
+SPECTRAL_KEYS = ("beta", "curvature", "temperature_k", "nu_peak_ghz")
+
+
 def _check_nside(value: int, lo: int = 1, hi: int = 64, what: str = "nside") -> int:
     if value < lo or value > hi or value & (value - 1):
         raise ValueError(f"{what} must be a power of two from {lo} to {hi}, got {value}")
@@ -336,7 +341,7 @@ class ModelConfig(_Strict):
     def global_path(self, name: str) -> tuple[str, str]:
         """(component, key) of a global parameter ``<component>_<key>`` that the model has free."""
         for comp, c in self.components():
-            for key in ("beta", "curvature", "temperature_k", "nu_peak_ghz"):
+            for key in SPECTRAL_KEYS:
                 if name == f"{comp}_{key}" and hasattr(c, key):
                     if not isinstance(getattr(c, key), Prior):
                         raise ValueError(f"global parameter {name!r} needs a prior ({{ mean = ..., sigma = ... }}) "

@@ -130,3 +130,14 @@ def test_coherent_residual_output(ensemble):
     assert s["residual"]["realizations"] == 8 and "residual_r_ok" in s["checks"]
     assert "residual" not in _stats(ensemble, "1", 0.1, "marginal")
     assert "Coherent residual" in (out / "ensemble.md").read_text()
+    # the same residual in the harmonic approximation (fgbias.likelihood.harmonic), its noise the
+    # mean variance of the realizations' covariances over the unmasked pixels
+    from fgbias.likelihood.harmonic import harmonic_r_shift
+    from fgbias.likelihood.residual import mean_covariance
+
+    keep = mask > 0.5
+    h = harmonic_r_shift(np.mean(res, axis=0), float(np.mean(mean_covariance(covs).variance[:, keep])), mask,
+                         r=0.1, n_real=8)
+    assert s["residual"]["harmonic"]["delta_r"] == pytest.approx(h["delta_r"], rel=1e-10)
+    assert s["residual"]["harmonic"]["sigma_r"] == pytest.approx(h["sigma_r"], rel=1e-12)
+    assert "harmonic / pixel Fisher σ(r)" in (out / "ensemble.md").read_text()

@@ -55,7 +55,7 @@ import math
 import numpy as np
 from scipy.special import logsumexp
 
-from fgbias.config import ModelConfig, Prior
+from fgbias.config import SPECTRAL_KEYS, ModelConfig, Prior
 from fgbias.errors import ConfigError
 
 #: Smallest learned prior width (see the module docstring).
@@ -72,7 +72,7 @@ def _free_paths(model: ModelConfig) -> list[tuple[str, str]]:
     """(component, key) of every free parameter, in model order."""
     out = []
     for name, comp in model.components():
-        for key in ("beta", "curvature", "temperature_k", "nu_peak_ghz"):
+        for key in SPECTRAL_KEYS:
             if isinstance(getattr(comp, key, None), Prior):
                 out.append((name, key))
     return out
