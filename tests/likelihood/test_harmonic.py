@@ -76,6 +76,19 @@ def test_harmonic_shift_of_a_tensor_shaped_residual_is_its_amplitude() -> None:
     assert raw.mean() > 10 * se_z
 
 
+def test_harmonic_shift_on_a_cut_sky_is_low_by_the_masks_mode_coupling() -> None:
+    """On a cut sky (|cos theta| >= 0.3, f_sky 0.71) the pseudo-spectrum / f_sky of a tensor-shaped
+    residual is biased low at the reionization bump (the mask spreads its power over neighbouring
+    multipoles), so the harmonic shift is 0.87 +- 0.02 of the true one (measured, 200 skies; 0.80
+    at f_sky 0.5).  Without the 1/f_sky it would be 0.62, with it twice 1.23."""
+    theta, _ = hp.pix2ang(NSIDE, np.arange(NPIX))
+    mask = (np.abs(np.cos(theta)) >= 0.3).astype(float)
+    eps = 0.01
+    d = np.array([harmonic_r_shift(_tensor_map(eps, 100 + k), SIG2, mask, 0.001, n_real=10**12)["delta_r"]
+                  for k in range(200)])
+    assert 0.78 < d.mean() / eps < 0.95, d.mean() / eps
+
+
 def test_harmonic_fisher_scales_with_the_sky_fraction_and_refuses_bad_input() -> None:
     full = harmonic_fisher(NSIDE, 1.0, SIG2, 0.001)
     half = harmonic_fisher(NSIDE, 0.5, SIG2, 0.001)
