@@ -291,7 +291,27 @@ def test_builtin_future_loads_and_validates():
     cfg = load_study("future")
     validate_config(cfg)
     assert cfg.instrument == ("litebird",) and cfg.r_inputs == (0.0, 0.001, 0.01) and cfg.name == "future"
-    assert {"C1", "V", "L", "Cc", "C1c", "VT", "BT"} <= set(cfg.cases)
+    assert {"C1", "V", "L", "Cc", "C1c", "VT", "VT2", "BT"} <= set(cfg.cases)
     for pair in cfg.compare:
         x, y = (get_case(c) for c in pair.split(":"))
         assert x.simulation == y.simulation, pair
+
+
+def test_a_parameter_per_region_is_checked_before_anything_runs(monkeypatch):
+    """A case with global_nside (one value per region): regions finer than the map, another
+    sampler or the joint posterior are refused by the study's validation, with one line."""
+    from fgbias.errors import ConfigError
+
+    cfg = quick_config(cases=("1", "VT2"), instrument=("litebird",))
+    validate_config(cfg)
+    with pytest.raises(ConfigError, match="set sampler"):
+        validate_config(quick_config(cases=("1", "VT2"), sampler="gibbs", samples=10))
+    with pytest.raises(ConfigError, match="one model for the sky"):
+        validate_config(quick_config(cases=("1", "VT2"), joint=True))
+    vt2 = get_case("VT2")
+    fine = vt2.model_copy(update={"model": vt2.model.model_copy(update={"global_nside": 16})})  # above Nside 8
+    from fgbias.study import paper
+
+    monkeypatch.setattr(paper, "resolve_cases", lambda ids, inst: [get_case("1"), fine])
+    with pytest.raises(ConfigError, match="above its parameters' Nside 8"):
+        validate_config(quick_config(cases=("1", "VT2")))

@@ -379,7 +379,10 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
                 for k, (idx, sm_r) in enumerate(parts):
                     ctx = HandoffContext(stream(seed, "handoff", 0, name, k),
                                          None if ref_units is None else ref_units[idx], sim_draws)
-                    cov[idx] = h.compute(sm_r, data.take(idx), region_posts[k], ctx)
+                    try:
+                        cov[idx] = h.compute(sm_r, data.take(idx), region_posts[k], ctx)
+                    except E.UnresolvedUnits as exc:  # name the unit in the sky's numbering
+                        raise E.UnresolvedUnits({int(idx[j]): why for j, why in exc.failed.items()}) from None
             handoff_cov[name] = _covariance(geom, cov)
         except E.UnresolvedUnits as exc:  # a simulated separation of response_sim
             raise NumericalError(f"hand-off {name}: " + unresolved_message(geom, exc.failed)) from None

@@ -713,6 +713,19 @@ def validate_config(cfg: StudyConfig) -> None:
             raise ConfigError(f"joint_options has an unknown option {key!r} (known: {', '.join(JOINT_DEFAULTS)})")
         if isinstance(value, bool) or not isinstance(value, int) or value < JOINT_LEAST[key]:
             raise ConfigError(f"joint_options {key} must be an integer >= {JOINT_LEAST[key]}, got {value!r}")
+    for cid, case in cases.items():
+        # a parameter per region (fgbias.separation.global_fit): regions hold whole index patches,
+        # and each region has its own model, so the exact sampler and no joint posterior
+        g = case.model.global_nside
+        if g is not None:
+            if g > (case.model.nside_beta or cfg.nside):
+                raise ConfigError(f"case {cid}: global_nside {g} is above its parameters' Nside "
+                                  f"{case.model.nside_beta or cfg.nside}")
+            if cfg.sampler != "exact":
+                raise ConfigError(f"case {cid} fits a parameter per region (global_nside): set sampler = \"exact\"")
+            if cfg.joint:
+                raise ConfigError(f"case {cid} fits a parameter per region (global_nside): the joint posterior "
+                                  f"needs one model for the sky")
     if cfg.joint:
         if cfg.sampler != "exact":
             raise ConfigError("the joint posterior is built on the exact sampler's grids: set sampler = \"exact\"")
