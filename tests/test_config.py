@@ -26,7 +26,7 @@ from fgbias.units import pixel_side_arcmin
 def test_every_table1_case_is_embedded() -> None:
     assert case_ids() == CASE_ORDER + EXTRA_CASES + FUTURE_CASES
     assert EXTRA_CASES == ["F5", "G5", "H5", "I5"]
-    assert FUTURE_CASES == ["C1", "Cc", "C1c", "V", "VT", "L", "BT"]
+    assert FUTURE_CASES == ["C1", "Cc", "C1c", "V", "VT", "VT2", "L", "BT"]
     assert CASE_ORDER == ["1", "2", "A", "B", "C", "D", "E", "F", "G", "H", "I", "F2", "G2", "F3", "F4", "H4"]
 
 
@@ -46,14 +46,14 @@ def test_cases_simulate_what_table1_says() -> None:
     assert s["C"].synchrotron.model == "curved_power_law" and s["C"].synchrotron.curvature == -0.3
     assert s["C"].synchrotron.nu0_ghz == 23.0
     assert s["Cc"] == s["C"] and s["C1c"] == s["C1"] and s["C1"].synchrotron.curvature == -0.1
-    assert s["VT"] == s["V"] and s["BT"] == s["B"]
+    assert s["VT"] == s["V"] == s["VT2"] and s["BT"] == s["B"]
     # dust: power law 1.5 at 353 GHz, two-component (FDS99 model 7) for A and B
     for cid in case_ids():
         d = s[cid].dust
         if cid in ("A", "B", "BT"):
             assert d.model == "two_component"
             assert (d.alpha1, d.alpha2, d.f1, d.q1_over_q2, d.t2_k) == (1.5, 2.6, 0.0309, 11.2, 16.4)
-        elif cid in ("V", "VT", "L"):  # issue 22: the d1 maps, and a line-of-sight spread about them
+        elif cid in ("V", "VT", "VT2", "L"):  # issue 22: the d1 maps, and a line-of-sight spread about them
             assert (d.model, d.beta, d.temperature_k) == ("mbb" if cid != "L" else "mbb_los", "d1", "d1"), cid
             assert (d.los_sigma_t_k, d.los_sigma_beta) == ((3.0, 0.1) if cid == "L" else (0.0, 0.0)), cid
         else:
