@@ -590,6 +590,19 @@ class UnresolvedUnits(NumericalError):
         super().__init__(f"the exact sampler could not resolve unit {k}{more}: {why}")
 
 
+#: The per-unit arrays of a :class:`UnitPosterior` (axis 0 the unit), joined by chunk or region.
+UNIT_ARRAYS = ("levels", "doublings", "log_evidence", "chi2_mean", "beta_mean", "beta_cov", "cmb_mean", "cmb_cov",
+               "check", "mode_gap", "retried")
+
+
+def _group_grids(pieces: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]) -> list[GridGroup]:
+    """(units, lo, hi, lnp) pieces as one :class:`GridGroup` per grid size, in size order."""
+    by_size: dict = {}
+    for piece in pieces:
+        by_size.setdefault(piece[3].shape[1:], []).append(piece)
+    return [GridGroup(*(np.concatenate([g[j] for g in gs]) for j in range(4))) for _, gs in sorted(by_size.items())]
+
+
 def run_exact(sm: SeparationModel, data: UnitData, settings: GridSettings | None = None,
               chunk: int | None = None, strict: bool = True) -> UnitPosterior:
     """The exact posterior of every unit (moments by quadrature), processed in chunks of units.
@@ -604,10 +617,8 @@ def run_exact(sm: SeparationModel, data: UnitData, settings: GridSettings | None
     dim = sm.n_dim
     if chunk is None:
         chunk = _chunk_size(u, max(s.n_fine, s.n_coarse) ** dim, max(p_el, sm.n_amp))
-    keys = ("levels", "doublings", "log_evidence", "chi2_mean", "beta_mean", "beta_cov", "cmb_mean", "cmb_cov", "check",
-            "mode_gap", "retried")
-    parts = {k: [] for k in keys}
-    grids: dict = {}
+    parts = {k: [] for k in UNIT_ARRAYS}
+    pieces: list = []
     n_nodes = 0
     failed: dict[int, str] = {}
     starts = list(range(0, u, chunk))
@@ -634,19 +645,15 @@ def run_exact(sm: SeparationModel, data: UnitData, settings: GridSettings | None
                 results.append(work(st))
                 bar.update(1)
     for start, res in zip(starts, results):
-        for k in keys:
+        for k in UNIT_ARRAYS:
             parts[k].append(res[k])
-        for units, lo, hi, lnp in res["grids"]:
-            grids.setdefault(lnp.shape[1:], []).append((units + start, lo, hi, lnp))
+        pieces += [(units + start, lo, hi, lnp) for units, lo, hi, lnp in res["grids"]]
         n_nodes += res["n_nodes"]
         failed.update({start + k: why for k, why in res["failed"].items()})
     if failed and strict:
         raise UnresolvedUnits(failed)
     cat = {k: np.concatenate(v) for k, v in parts.items()}
-    groups = [GridGroup(np.concatenate([g[0] for g in gs]), np.concatenate([g[1] for g in gs]),
-                        np.concatenate([g[2] for g in gs]), np.concatenate([g[3] for g in gs]))
-              for _, gs in sorted(grids.items())]
-    return UnitPosterior(grids=groups, n_nodes=n_nodes, settings=s, failed=failed,
+    return UnitPosterior(grids=_group_grids(pieces), n_nodes=n_nodes, settings=s, failed=failed,
                          timings={"grid_s": time.perf_counter() - t0}, **cat)
 
 
@@ -661,23 +668,14 @@ def merge_posteriors(parts: list[tuple[np.ndarray, UnitPosterior]], n_units: int
     if len(parts) == 1 and np.array_equal(parts[0][0], np.arange(n_units)):
         return parts[0][1]
     first = parts[0][1]
-    keys = ("levels", "doublings", "log_evidence", "chi2_mean", "beta_mean", "beta_cov", "cmb_mean", "cmb_cov",
-            "check", "mode_gap", "retried")
     out = {}
-    for k in keys:
+    for k in UNIT_ARRAYS:
         ref = getattr(first, k)
         arr = np.empty((n_units,) + ref.shape[1:], dtype=ref.dtype)
         for idx, post in parts:
             arr[idx] = getattr(post, k)
         out[k] = arr
-    groups: dict = {}
-    for idx, post in parts:
-        for g in post.grids:
-            groups.setdefault(g.lnp.shape[1:], []).append(GridGroup(idx[g.index], g.lo, g.hi, g.lnp))
-    grids = []
-    for _, gs in sorted(groups.items()):
-        grids.append(GridGroup(np.concatenate([g.index for g in gs]), np.concatenate([g.lo for g in gs]),
-                               np.concatenate([g.hi for g in gs]), np.concatenate([g.lnp for g in gs])))
+    grids = _group_grids([(idx[g.index], g.lo, g.hi, g.lnp) for idx, post in parts for g in post.grids])
     failed = {int(idx[k]): why for idx, post in parts for k, why in post.failed.items()}
     return UnitPosterior(grids=grids, n_nodes=sum(p.n_nodes for _, p in parts), settings=first.settings,
                          failed=failed, timings={"grid_s": sum(p.timings.get("grid_s", 0.0) for _, p in parts)},

@@ -260,8 +260,9 @@ def fit_global_regions(model: ModelConfig, obs, grid=None) -> tuple[list[tuple[n
         t_hat, fit = _fit_one(model, obs, sub, grid, path, label)
         regions.append((idx, with_value(model, path, t_hat)))
         fits.append({"region": int(k), "units": int(idx.size), **fit})
+    where = "one sky-wide parameter" if model.global_nside is None else "one parameter per region"
     info = {
-        "method": "marginal posterior maximum of one parameter per region (plug-in; evidence by quadrature over it)",
+        "method": f"marginal posterior maximum of {where} (plug-in; evidence by quadrature over it)",
         "parameter": name, "global_nside": model.global_nside,
         "prior": {"mean": prior.mean, "sigma": prior.sigma, "bounds": list(prior.support)},
         "log_evidence_offset": float(sum(f["log_evidence_offset"] for f in fits)),
@@ -269,7 +270,6 @@ def fit_global_regions(model: ModelConfig, obs, grid=None) -> tuple[list[tuple[n
     }
     if model.global_nside is None:
         info.update({k: v for k, v in fits[0].items() if k not in ("region", "units")})
-        info["method"] = "marginal posterior maximum of one sky-wide parameter (plug-in; evidence by quadrature over it)"
     else:
         info["regions"] = fits
         info["exact_runs_note"] = "each on one region's units"
