@@ -99,6 +99,11 @@ class DustSim(_Strict):
     # gt=0 (test-suite fix): a negative temperature or frequency gave finite but meaningless maps
     temperature_k: float | Literal["d1"] = Field(
         19.6, description="temperature of the one-component mbb [K], or 'd1': the PySM-d1 map (14-31 K)")
+    # issue 22, item 6: the sky a T_d per region (ModelConfig.global_nside) fits exactly, so that
+    # its sigma(r) can be compared across band sets with the model right (Fuskeland et al. 2023)
+    temperature_nside: int | None = Field(
+        None, description="with temperature_k = 'd1': the map averaged over each HEALPix pixel at this Nside "
+        "(a power of two, at most the map's), one temperature per region; default none (the map as it is)")
     # mbb_los: a line-of-sight superposition of modified black bodies about (beta, T) -- the SED
     # distortion that moment expansions address (Chluba et al. 2017); Gaussian spreads, integrated
     # by Gauss-Hermite quadrature over the fraction of the 353 GHz emission (fgbias.sed.mbb_los)
@@ -141,6 +146,12 @@ class DustSim(_Strict):
 
     @model_validator(mode="after")
     def _los(self) -> "DustSim":
+        if self.temperature_nside is not None:
+            n = self.temperature_nside
+            if self.temperature_k != "d1":
+                raise ValueError("temperature_nside averages the d1 temperature map: it needs temperature_k = 'd1'")
+            if not (isinstance(n, int) and n >= 1 and n & (n - 1) == 0):
+                raise ValueError(f"temperature_nside must be a power of two >= 1, got {n}")
         if "d1" in (self.beta, self.temperature_k) and self.model not in ("mbb", "mbb_los"):
             raise ValueError(f"the d1 maps are a modified black body's: model 'mbb' or 'mbb_los', not {self.model!r}")
         if self.model == "mbb_los":
@@ -406,6 +417,8 @@ def describe_simulation(sim: SimulationConfig) -> str:
     if d.enabled:
         b = "d1 map" if d.beta == "d1" else f"{d.beta:g}"
         t = "d1 map" if d.temperature_k == "d1" else f"{d.temperature_k:g}K"
+        if d.temperature_nside is not None:
+            t += f" (mean per Nside-{d.temperature_nside} region)"
         parts.append({"power_law": f"dust power-law beta={b}", "mbb": f"dust mbb beta={b} T={t}",
                       "mbb_los": f"dust mbb line-of-sight superposition about beta={b} T={t} "
                                  f"(rms {d.los_sigma_beta:g}, {d.los_sigma_t_k:g}K)",

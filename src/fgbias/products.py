@@ -15,9 +15,17 @@ posterior covariance has a structure fixed by the geometry of the spectral param
     per Stokes parameter when Q and U are independent); stored as ``blocks/<k>/index`` (positions
     in x) and ``blocks/<k>/matrix``.
 
-In every case the file has the dataset ``variance`` of shape (2, Np): the diagonal, for Q and U
-in map order. File attributes state ``unit = 'uK_CMB^2'``, ``ordering = 'RING'``,
-``vector_order = 'Q then U'``, ``polarization_convention = 'COSMO'``.
+In every case the file has the dataset ``variance`` of shape (2, Np): the diagonal of the blocks,
+for Q and U in map order.
+
+Modes (any kind).  A spectral parameter shared by a region or the whole sky and fitted to it
+(:mod:`fgbias.separation.global_fit`) moves every pixel of its region together: its uncertainty
+is a correlated error the blocks cannot hold.  It is stored as ``modes`` of shape (k, 2, Np),
+uK_CMB, one vector ``v_j`` per region, and the covariance is ``blocks + sum_j v_j v_j^T``.  A file
+without ``modes`` has none (every file written before them).
+
+File attributes state ``unit = 'uK_CMB^2'``, ``ordering = 'RING'``, ``vector_order = 'Q then U'``,
+``polarization_convention = 'COSMO'``; the ``modes`` dataset states ``unit = 'uK_CMB'``.
 """
 
 from __future__ import annotations
@@ -49,12 +57,16 @@ class CMBCovariance:
         ``Cov(Q_p, U_p)`` for kind 'pixel2x2'.
     blocks : list of (index, matrix), optional
         For kind 'patch': ``index`` (int array into the 2 Np vector) and the dense block.
+    modes : ndarray, shape (k, 2, npix), optional
+        Low-rank part in uK_CMB: the covariance is the blocks' plus ``sum_j v_j v_j^T`` (module
+        docstring); ``None`` (default) or k = 0: none.
     """
 
     kind: CovKind
     variance: np.ndarray
     qu_covariance: np.ndarray | None = None
     blocks: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
+    modes: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.variance.ndim != 2 or self.variance.shape[0] != 2:
@@ -66,6 +78,30 @@ class CMBCovariance:
             raise MapError("a patch covariance needs its blocks")
         if self.kind not in ("diagonal", "pixel2x2", "patch"):
             raise MapError(f"unknown covariance kind {self.kind!r}")
+        if self.modes is not None:
+            m = np.asarray(self.modes)
+            if m.ndim != 3 or m.shape[1:] != self.variance.shape or not np.all(np.isfinite(m)):
+                raise MapError(f"covariance modes must be finite with shape (k, 2, npix) = (k, {self.variance.shape[0]}, "
+                               f"{self.variance.shape[1]}), got {m.shape}")
+
+    @property
+    def n_modes(self) -> int:
+        """Number of low-rank modes (0 without)."""
+        return 0 if self.modes is None else int(np.shape(self.modes)[0])
+
+    def total_variance(self) -> np.ndarray:
+        """The full diagonal (2, npix), uK_CMB^2: the blocks' variance plus the modes' ``sum_j v_j^2``."""
+        if not self.n_modes:
+            return self.variance
+        return self.variance + np.sum(np.asarray(self.modes) ** 2, axis=0)
+
+    def mode_matrix(self, pixels: np.ndarray | None = None) -> np.ndarray:
+        """The modes as columns (n, k) of ``[Q(pixels), U(pixels)]`` (all pixels by default), uK_CMB."""
+        pix = np.arange(self.npix) if pixels is None else np.asarray(pixels)
+        if not self.n_modes:
+            return np.zeros((2 * pix.size, 0))
+        m = np.asarray(self.modes, dtype=np.float64)
+        return np.concatenate([m[:, 0, pix], m[:, 1, pix]], axis=1).T
 
     @property
     def npix(self) -> int:
@@ -85,13 +121,16 @@ class CMBCovariance:
                 p = pos[index]
                 keep = p >= 0
                 out[np.ix_(p[keep], p[keep])] = mat[np.ix_(keep, keep)]
-            return out
-        out = np.diag(self.variance[:, pix].reshape(-1))
-        if self.kind == "pixel2x2":
-            k = pix.size
-            c = self.qu_covariance[pix]
-            out[np.arange(k), np.arange(k) + k] = c
-            out[np.arange(k) + k, np.arange(k)] = c
+        else:
+            out = np.diag(self.variance[:, pix].reshape(-1))
+            if self.kind == "pixel2x2":
+                k = pix.size
+                c = self.qu_covariance[pix]
+                out[np.arange(k), np.arange(k) + k] = c
+                out[np.arange(k) + k, np.arange(k)] = c
+        if self.n_modes:
+            v = self.mode_matrix(pix)
+            out += v @ v.T
         return out
 
 
@@ -133,6 +172,10 @@ def write_covariance(path: str | Path, cov: CMBCovariance, attrs: dict | None = 
                 g = grp.create_group(f"{k:06d}")
                 g.create_dataset("index", data=np.asarray(index, dtype=np.int64))
                 g.create_dataset("matrix", data=mat)
+        if cov.n_modes:
+            d = h5.create_dataset("modes", data=np.asarray(cov.modes, dtype=np.float64))
+            d.attrs["unit"] = "uK_CMB"
+            d.attrs["meaning"] = "low-rank part: the covariance is the blocks' plus sum_j v_j v_j^T, v_j = modes[j] (Q, U)"
 
 
 def read_covariance(path: str | Path) -> CMBCovariance:
@@ -155,9 +198,14 @@ def read_covariance(path: str | Path) -> CMBCovariance:
                 for name in sorted(h5["blocks"]):
                     g = h5["blocks"][name]
                     blocks.append((np.asarray(g["index"]), np.asarray(g["matrix"])))
+            modes = None
+            if "modes" in h5:
+                if str(h5["modes"].attrs.get("unit", "")).strip() != "uK_CMB":
+                    raise MapError(f"covariance {p}: its modes have unit {h5['modes'].attrs.get('unit', '')!r}; expected uK_CMB")
+                modes = np.asarray(h5["modes"])
     except (OSError, KeyError) as exc:
         raise MapError(f"cannot read covariance {p}: {exc}") from None
-    return CMBCovariance(kind=kind, variance=variance, qu_covariance=qu, blocks=blocks)
+    return CMBCovariance(kind=kind, variance=variance, qu_covariance=qu, blocks=blocks, modes=modes)
 
 
 def write_cmb_mean(path: str | Path, mean: np.ndarray) -> None:

@@ -152,6 +152,65 @@ def test_non_diagonal_covariances_match_brute_force():
             assert abs(curve.exact(np.array([r]))[0] - ref) < 1e-6
 
 
+def test_covariance_modes_match_brute_force():
+    """A covariance with low-rank modes (a spectral parameter fitted per region: N = blocks +
+    sum_j v_j v_j^T) against the definition: the modes' outer products added by hand to the
+    diagonal, r at three values on the default (low-rank) and the dense path, tau at two."""
+    nside = 4
+    npix = 12 * nside**2
+    rng = np.random.default_rng(11)
+    mask = p06like_mask(nside)
+    pix = np.flatnonzero(mask)
+    var = rng.uniform(0.005, 0.02, (2, npix))
+    # three regions' modes, each on its own pixels and of the size of a pixel's noise (as measured)
+    modes = np.zeros((3, 2, npix))
+    for j, (a, b) in enumerate(((0, 40), (60, 130), (150, npix))):
+        modes[j, :, a:b] = 0.1 * rng.standard_normal((2, b - a))
+    cov = CMBCovariance("diagonal", var, modes=modes)
+    ref_n = np.diag(np.concatenate([var[0, pix], var[1, pix]]))
+    for v in modes:
+        x = np.concatenate([v[0, pix], v[1, pix]])
+        ref_n += np.outer(x, x)
+    m = white_noise_ensemble(nside, 0.1, 0.1, 1, seed=5)[0]
+    np.testing.assert_allclose(cov.dense(pix), ref_n, rtol=1e-14, atol=1e-16)
+    np.testing.assert_allclose(cov.total_variance()[:, pix].ravel(), np.diag(ref_n), rtol=1e-14)
+    for dense in (False, True):
+        lik = PixelLikelihood(m, cov, mask, dense=dense)
+        np.testing.assert_allclose(lik.noise, ref_n, rtol=1e-14, atol=1e-16)
+        curve = lik.r_curve()
+        for r in (0.0, 0.05, 0.3):
+            assert abs(curve.exact(np.array([r]))[0] - _reference_lnl_nside(m, ref_n, mask, r, 0.1, nside)) < 1e-6
+        tc = lik.tau_curve(r=0.05)
+        # at two shipped-grid values of tau (the reference reads the shipped spectra there)
+        on_grid = [i for i, t in enumerate(tc.values) if np.min(np.abs(tau_grid() - t)) < 1e-9]
+        for i in (on_grid[len(on_grid) // 3], on_grid[2 * len(on_grid) // 3]):
+            t = float(tau_grid()[np.argmin(np.abs(tau_grid() - tc.values[i]))])
+            assert abs(tc.lnl[i] - _reference_lnl_nside(m, ref_n, mask, 0.05, t, nside)) < 1e-6
+    # the modes matter: without them ln L differs by far more than the tolerance
+    plain = PixelLikelihood(m, CMBCovariance("diagonal", var), mask).r_curve()
+    assert abs(plain.exact(np.array([0.05]))[0] - _reference_lnl_nside(m, ref_n, mask, 0.05, 0.1, nside)) > 1.0
+
+
+def test_covariance_modes_are_checked_and_survive_the_file(tmp_path):
+    from fgbias.products import read_covariance, write_covariance
+
+    npix = 192
+    var = np.full((2, npix), 0.01)
+    modes = np.random.default_rng(2).standard_normal((2, 2, npix))
+    path = tmp_path / "cov.h5"
+    write_covariance(path, CMBCovariance("diagonal", var, modes=modes))
+    back = read_covariance(path)
+    assert back.n_modes == 2 and np.array_equal(back.modes, modes)
+    write_covariance(path, CMBCovariance("diagonal", var))
+    assert read_covariance(path).modes is None and read_covariance(path).n_modes == 0
+    with pytest.raises(MapError, match="modes must be finite"):
+        CMBCovariance("diagonal", var, modes=modes[:, :, :10])
+    bad = modes.copy()
+    bad[0, 0, 0] = np.nan
+    with pytest.raises(MapError, match="modes must be finite"):
+        CMBCovariance("diagonal", var, modes=bad)
+
+
 def _reference_lnl_nside(m, cov_dense, mask, r, tau, nside):
     pix = np.flatnonzero(mask)
     s, t = scalar_tensor(tau)

@@ -91,3 +91,13 @@ def test_mean_covariance_averages_each_part():
     m = mean_covariance([a, b])
     assert np.allclose(m.variance, 2.0) and np.allclose(m.qu_covariance, -0.1)
     assert np.allclose(m.dense(), 0.5 * (a.dense() + b.dense()))
+    # low-rank modes (a region's shared parameter): the mean of v v^T over realizations, exactly,
+    # with one realization that has none
+    rng = np.random.default_rng(4)
+    c = CMBCovariance("pixel2x2", np.full((2, NPIX), 2.0), qu_covariance=np.full(NPIX, 0.1),
+                      modes=0.3 * rng.standard_normal((2, 2, NPIX)))
+    d = CMBCovariance("pixel2x2", np.full((2, NPIX), 1.0), qu_covariance=np.full(NPIX, 0.0),
+                      modes=0.3 * rng.standard_normal((1, 2, NPIX)))
+    m = mean_covariance([a, c, d])
+    assert m.n_modes == 3
+    np.testing.assert_allclose(m.dense(), (a.dense() + c.dense() + d.dense()) / 3, rtol=1e-13, atol=1e-15)

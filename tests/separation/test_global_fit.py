@@ -39,8 +39,9 @@ def _sky(k: int):
     return simulate(get_case("Cc"), 0.0, k, nside=NSIDE).observation
 
 
-def _log_post(model, obs, theta: float) -> float:
-    """ln p(theta) + sum_u ln Z_u(theta), the prior normalized on its support (independent code)."""
+def _scan_point(model, obs, theta: float) -> tuple[float, np.ndarray]:
+    """ln p(theta) + sum_u ln Z_u(theta), the prior normalized on its support (independent code),
+    and the CMB posterior means per unit at theta (U, P), uK_CMB."""
     from scipy.stats import truncnorm
 
     p = model.synchrotron.curvature
@@ -48,17 +49,39 @@ def _log_post(model, obs, theta: float) -> float:
     lp = truncnorm.logpdf(theta, (lo - p.mean) / p.sigma, (hi - p.mean) / p.sigma, loc=p.mean, scale=p.sigma)
     sm, o = build_model(with_value(model, ("synchrotron", "curvature"), theta), obs)
     geom = make_geometry(o.nside, None, False)
-    return float(np.sum(E.run_exact(sm, E.UnitData.build(*unit_data(o, geom))).log_evidence)) + lp
+    post = E.run_exact(sm, E.UnitData.build(*unit_data(o, geom)))
+    return float(np.sum(post.log_evidence)) + lp, post.cmb_mean
+
+
+def _log_post(model, obs, theta: float) -> float:
+    return _scan_point(model, obs, theta)[0]
 
 
 def test_global_fit_against_a_brute_force_scan() -> None:
+    """The fit's maximum, width, evidence and CMB mode against a 41-point scan of the marginal
+    posterior.  The mode's reference is the scan's own marginalization over theta: the
+    posterior-weighted covariance of the CMB means, ``int p(theta|d) (m(theta) - m_bar)(...)^T``
+    (trapezoid), whose leading eigenvector and trace the rank-one ``v v^T`` must match."""
+    from fgbias.separation.global_fit import fit_global_regions
+
     model, obs = _model(), _sky(0)
     fixed, info = fit_global_params(model, obs)
     t, s = info["theta_hat"], info["sigma_theta"]
     assert fixed.synchrotron.curvature == pytest.approx(t, rel=1e-15) and fixed.global_params == []
     grid = t + s * np.linspace(-5, 5, 41)
-    f = np.array([_log_post(model, obs, x) for x in grid])
+    scan = [_scan_point(model, obs, x) for x in grid]
+    f = np.array([lp for lp, _ in scan])
     w = np.exp(f - f.max())
+    # theta's contribution to the CMB's posterior covariance, by brute force over the scan
+    means = np.array([m.ravel() for _, m in scan])  # (41, U P)
+    tw = np.concatenate([[0.5], np.ones(39), [0.5]]) * np.diff(grid)[0] * w
+    tw /= tw.sum()
+    dev = (means - tw @ means) * np.sqrt(tw)[:, None]
+    u_svd, sv, vt = np.linalg.svd(dev, full_matrices=False)
+    mode = fit_global_regions(model, obs)[0][0].mode.ravel()
+    assert float(np.sum(sv**2)) == pytest.approx(float(mode @ mode), rel=0.03)  # the trace
+    assert sv[1] ** 2 < 1e-3 * sv[0] ** 2  # rank one: the map is linear in theta across the posterior
+    assert abs(float(vt[0] @ mode)) / np.linalg.norm(mode) > 0.999  # its direction
     z = np.trapezoid(w, grid)
     mean = np.trapezoid(w * grid, grid) / z
     sd = math.sqrt(np.trapezoid(w * (grid - mean) ** 2, grid) / z)
@@ -104,6 +127,41 @@ def test_global_fit_is_nearly_unbiased_and_its_width_is_its_scatter() -> None:
     assert 0.65 < t.std(ddof=1) / s.mean() < 1.35, (t.std(ddof=1), s.mean())
     # and the width is small against the prior's: the data, not the prior, set the value
     assert s.mean() < 0.05 * 0.5
+
+
+@pytest.mark.slow
+def test_the_mode_is_the_map_error_s_scatter_along_it() -> None:
+    """16 LiteBIRD skies at Nside 4: along each sky's mode direction ``u = v/|v|`` the map error
+    ``e = m - CMB_in`` scatters by ``sqrt(u^T (C + v v^T) u)`` (the response hand-off with the
+    mode), not by ``sqrt(u^T C u)`` (the plug-in's).  There the fitted curvature's uncertainty
+    (``|v|^2``) is about 2.6 times the blocks' variance along u, so without the mode the scatter
+    would be about 1.9 times its stated size.  The test checks the scatter (ddof 1), not the
+    mean: the offset of theta_hat (0.5 sigma_theta, test above) and the per-pixel index
+    posteriors leave a coherent residual along u, which is the study's bias, not the
+    covariance's.  Slow (about 5 min): outside CI; its fast guards are the scan's mixture and the
+    finite-difference test of the regional separation."""
+    from fgbias.separation import separate
+    from fgbias.study.paper import observed_case
+
+    case = observed_case(get_case("Cc"), ("litebird",))
+    z_with, z_plain, ratio = [], [], []
+    for k in range(16):
+        sky = simulate(case, 0.0, k, nside=NSIDE)
+        res = separate(sky.observation, _model(), n_samples=0)
+        cov = res.handoff_covariances["response"]
+        v = cov.modes[0].ravel()
+        u = v / np.linalg.norm(v)
+        full = cov.dense()
+        blocks = u @ (full - np.outer(v, v)) @ u
+        e = float(u @ (res.cmb.mean - sky.cmb).ravel())
+        z_with.append(e / math.sqrt(u @ full @ u))
+        z_plain.append(e / math.sqrt(blocks))
+        ratio.append(float(v @ v) / blocks)
+    z_with, z_plain = np.array(z_with), np.array(z_plain)
+    assert np.mean(ratio) > 1.5, np.mean(ratio)  # the mode is a large part of the error along u
+    # the variance of 16 unit normals (ddof 1): 0.39-1.83 holds 99%
+    assert 0.39 < z_with.var(ddof=1) < 1.83, (z_with.var(ddof=1), z_with.mean())
+    assert z_plain.var(ddof=1) > 1.83, z_plain.var(ddof=1)  # the plug-in's covariance fails it
 
 
 def test_global_fit_refuses_what_it_cannot_do() -> None:
@@ -243,6 +301,20 @@ def test_regional_separation_is_each_region_separated_with_its_own_value(regiona
             np.testing.assert_allclose(res.beta_mean[name][..., pix], ref.beta_mean[name][..., pix], rtol=1e-12)
         hr, hf = res.handoff_covariances["response"], ref.handoff_covariances["response"]
         np.testing.assert_allclose(hr.variance[:, pix], hf.variance[:, pix], rtol=1e-12)
+        # the region's CMB mode: sigma_theta dm/dtheta, the difference of the full-sky separations
+        # at theta_hat +- sigma_theta on its pixels, zero on every other pixel
+        t, sg = f["theta_hat"], f["sigma_theta"]
+        up, down = (separate(obs, with_value(model, ("synchrotron", "curvature"), t + x), n_samples=0).cmb.mean
+                    for x in (sg, -sg))
+        mode = res.cmb.covariance.modes[k]
+        np.testing.assert_allclose(mode[:, pix], 0.5 * (up - down)[:, pix], rtol=1e-9, atol=1e-12)
+        others = np.setdiff1d(np.arange(npix), pix)
+        assert np.all(mode[:, others] == 0.0)
+        assert f["cmb_mode_rms_uK"] == pytest.approx(float(np.sqrt(np.mean(mode[:, pix] ** 2))), rel=1e-12)
+    # one mode per region, the same in every hand-off's covariance
+    assert res.cmb.covariance.n_modes == 12
+    for name, cov in res.handoff_covariances.items():
+        assert np.array_equal(cov.modes, res.cmb.covariance.modes), name
     # the draws: each region's CMB amplitudes from its own model, so their mean is the posterior
     # mean within the 8 draws' Monte-Carlo error in every pixel (one model for all regions would
     # put the CMB tens of sigma off in the others at LiteBIRD noise)

@@ -257,3 +257,28 @@ def test_dust_d1_and_los_options_are_checked() -> None:
     with pytest.raises(ValidationError, match="temperature_k"):
         DustSim(model="mbb", temperature_k=-1.0)
     DustSim(model="mbb_los", beta="d1", temperature_k="d1", los_sigma_t_k=3.0, los_sigma_beta=0.1)
+    with pytest.raises(ValidationError, match="needs temperature_k = 'd1'"):
+        DustSim(model="mbb", temperature_nside=2)
+    with pytest.raises(ValidationError, match="power of two"):
+        DustSim(model="mbb", temperature_k="d1", temperature_nside=3)
+
+
+def test_dust_temperature_averaged_per_region(templates) -> None:
+    """temperature_nside: the d1 temperature map averaged over each Nside-2 pixel, against
+    healpy's own degrade-and-upgrade (ud_grade: the mean of a pixel's children), and the sky's
+    truth map is that one; a region finer than the map is refused with one line."""
+    import healpy as hp
+
+    from fgbias.config import DustSim, SimulationConfig
+    from fgbias.errors import ConfigError
+
+    sim = SimulationConfig(nside=NSIDE, dust=DustSim(model="mbb", beta="d1", temperature_k="d1", temperature_nside=2))
+    dust = next(c for c in build_foregrounds(sim, templates, NSIDE) if c.name == "dust")
+    ref = hp.ud_grade(hp.ud_grade(templates.dust_t_d1, 2), NSIDE)
+    np.testing.assert_allclose(dust.temperature_k, ref, rtol=1e-14)
+    assert np.unique(dust.temperature_k).size == 48  # one value per region
+    np.testing.assert_array_equal(dust.beta, templates.dust_beta_d1)  # the index map untouched
+    fine = SimulationConfig(nside=NSIDE, dust=DustSim(model="mbb", beta="d1", temperature_k="d1",
+                                                      temperature_nside=2 * NSIDE))
+    with pytest.raises(ConfigError, match="above the map's Nside"):
+        build_foregrounds(fine, templates, NSIDE)

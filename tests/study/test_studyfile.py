@@ -315,3 +315,9 @@ def test_a_parameter_per_region_is_checked_before_anything_runs(monkeypatch):
     monkeypatch.setattr(paper, "resolve_cases", lambda ids, inst: [get_case("1"), fine])
     with pytest.raises(ConfigError, match="above its parameters' Nside 8"):
         validate_config(quick_config(cases=("1", "VT2")))
+    # a sky whose dust temperature is averaged over regions finer than the map
+    dust = vt2.simulation.dust.model_copy(update={"temperature_nside": 16})
+    warm = vt2.model_copy(update={"simulation": vt2.simulation.model_copy(update={"dust": dust})})
+    monkeypatch.setattr(paper, "resolve_cases", lambda ids, inst: [get_case("1"), warm])
+    with pytest.raises(ConfigError, match="temperature_nside 16 is above the study's Nside 8"):
+        validate_config(quick_config(cases=("1", "VT2")))

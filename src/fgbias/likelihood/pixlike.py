@@ -4,6 +4,8 @@
 with ``m = [Q(p), U(p)]`` in uK_CMB, ``N`` the separation's posterior covariance of those
 pixels and ``S`` the signal covariance (:mod:`fgbias.likelihood.signal`) of
 ``C_l = scalar(tau) + r tensor(tau)`` from the shipped spectra (``A_s e^{-2 tau}`` fixed).
+``N`` holds the covariance's blocks and, where it has them, its low-rank modes ``V V^T`` (a
+spectral parameter fitted per region: :mod:`fgbias.products`), added wherever ``N`` enters.
 
 r (tau fixed).  ``S(r) + N = A + r B`` with ``A = S_scalar + N = L L^T`` and ``B = S_tensor``.
 With ``L^-1 B L^-T = V diag(lambda) V^T`` (one Cholesky, one reduction, one symmetric
@@ -318,6 +320,9 @@ class PixelLikelihood:
         else:
             self.noise_diag, self._noise_off = _sparse_noise(covariance, keep)
         self.noise_diag = self.noise_diag + reg
+        # the low-rank part (CMBCovariance.modes: a spectral parameter shared by a region), as
+        # columns V (n, k) of the unmasked values: N = blocks + V V^T, added wherever N is
+        self._noise_modes = covariance.mode_matrix(keep) if covariance.n_modes else None
         self.geometry: SignalGeometry = signal_geometry(nside, keep, lmax)
         self._rfactors: dict[float, _RFactor] = {}
         self._work: np.ndarray | None = None
@@ -355,17 +360,16 @@ class PixelLikelihood:
     @property
     def noise(self) -> np.ndarray:
         """``N`` of the unmasked pixels (n, n) in uK_CMB^2, regularization included."""
-        out = np.diag(self.noise_diag)
-        if self._noise_off is not None:
-            rows, cols, vals = self._noise_off
-            out[rows, cols] = vals
-        return out
+        return self._add_noise(np.zeros((self.n, self.n)))
 
     def _add_noise(self, s: np.ndarray) -> np.ndarray:
         s[np.diag_indices(self.n)] += self.noise_diag
         if self._noise_off is not None:
             rows, cols, vals = self._noise_off
             s[rows, cols] += vals  # distinct (row, col) pairs: no entry is added twice
+        if self._noise_modes is not None:
+            v = self._noise_modes
+            s += v @ v.T
         return s
 
     def _workspace(self) -> np.ndarray:

@@ -56,13 +56,19 @@ __all__ = ["mean_covariance", "residual_r_shift"]
 
 
 def mean_covariance(covs: list[CMBCovariance]) -> CMBCovariance:
-    """The mean of the realizations' covariances (same kind and block layout), uK_CMB^2."""
+    """The mean of the realizations' covariances (same kind and block layout), uK_CMB^2.
+
+    Low-rank modes average exactly as ``mean_i V_i V_i^T = W W^T`` with ``W`` every realization's
+    modes side by side, each divided by ``sqrt(R)``.
+    """
     if not covs:
         raise FgbiasError("no covariance to average")
     first = covs[0]
     if any(c.kind != first.kind or c.variance.shape != first.variance.shape for c in covs):
         raise FgbiasError("the realizations' covariances differ in kind or Nside: they cannot be averaged")
     variance = np.mean([c.variance for c in covs], axis=0)
+    with_modes = [np.asarray(c.modes) for c in covs if c.n_modes]
+    first = replace(first, modes=np.concatenate(with_modes) / math.sqrt(len(covs)) if with_modes else None)
     if first.kind == "diagonal":
         return replace(first, variance=variance)
     if first.kind == "pixel2x2":

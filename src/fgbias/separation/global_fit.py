@@ -30,9 +30,18 @@ support brackets the highest maximum, then bounded Brent refines it to :data:`XA
 width (:func:`maximize_1d`); its width ``sigma_theta`` comes from a parabola through
 ``theta_hat +- h`` with ``h`` first 1% of the prior width, then the parabola's own sigma (a second,
 scale-matched pass), and both widths are recorded.  The separation is the usual one at
-``theta_hat``: a plug-in (empirical-Bayes) posterior whose neglected spread of ``theta`` is recorded
-beside it (``sigma_theta``; it is small against each unit's own uncertainty when the data constrain
-``theta`` much better than a pixel does, which the record lets the user check).
+``theta_hat``: its map and index maps are those of the plug-in (empirical-Bayes) posterior.  The
+spread of ``theta`` is not neglected in the CMB's covariance: to first order it moves the map of
+every unit of the region together, ``delta a_u = (dE[a_cmb,u | d, theta]/dtheta) delta theta``
+with ``delta theta ~ N(0, sigma_theta^2)``, a rank-one term ``v v^T`` per region with
+``v = sigma_theta dE[a_cmb | d, theta]/dtheta``, zero outside the region.  ``v`` is the central
+difference of the CMB posterior means at ``theta_hat +- sigma_theta`` (quadrature nodes already
+evaluated; a secant across the 1-sigma range, so the curvature of the map in theta within it is
+included), and every hand-off's covariance carries it as a mode
+(:class:`fgbias.products.CMBCovariance`).  The same term is right for the frequentist hand-offs:
+the noise moves ``theta_hat`` by ``sigma_theta`` to first order (asymptotically the posterior
+width is the estimator's scatter), and the map with it.  What a mode cannot hold: the
+dependence of each unit's own covariance on ``theta`` (second order).
 
 Evidence of the model (for model comparison against a model without the global parameter, same
 amplitudes and amplitude prior): the integral over ``theta``::
@@ -56,6 +65,7 @@ exact run over the units concerned.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import minimize_scalar
@@ -73,6 +83,27 @@ QUAD_HALF = 6
 QUAD_DECAY = 12.0
 #: ... but no further than this many sigma_theta (a width that far off is an error).
 QUAD_MAX = 30
+@dataclass(frozen=True)
+class GlobalRegion:
+    """One region's fit: its units, the model fixed at its ``theta_hat``, and its CMB mode.
+
+    Attributes
+    ----------
+    units : ndarray of int
+        Indices of its units in the separation's unit order
+        (:func:`fgbias.separation.model.make_geometry`).
+    model : ModelConfig
+        The model with the global parameter fixed to the region's ``theta_hat``.
+    mode : ndarray, shape (len(units), P)
+        ``sigma_theta dE[a_cmb | d, theta]/dtheta`` at ``theta_hat`` per unit element, uK_CMB
+        (module docstring): the CMB error that the region's uncertainty in theta adds.
+    """
+
+    units: np.ndarray
+    model: ModelConfig
+    mode: np.ndarray
+
+
 def maximize_1d(f, lo: float, hi: float, xatol: float, n_scan: int = N_SCAN) -> float:
     """The maximum of ``f`` on ``[lo, hi]``: the best of ``n_scan`` evenly spaced points, then
     bounded Brent between that point's neighbours (to ``xatol``).
@@ -123,8 +154,9 @@ def region_of_units(geom, nside_region: int | None) -> np.ndarray:
     return hp.nest2ring(nside_region, parent).astype(np.int64)
 
 
-def _fit_one(model: ModelConfig, obs, data, grid, path: tuple[str, str], label: str) -> tuple[float, dict]:
-    """Maximum, width and evidence integral of ``ln p(theta) + sum_u ln Z_u(theta)`` over the units of ``data``."""
+def _fit_one(model: ModelConfig, obs, data, grid, path: tuple[str, str], label: str) -> tuple[float, np.ndarray, dict]:
+    """Maximum, CMB mode (U, P; uK_CMB), width and evidence integral of ``ln p(theta) + sum_u ln Z_u(theta)``
+    over the units of ``data``."""
     from fgbias.separation import exact as E
     from fgbias.separation.model import build_model
 
@@ -141,6 +173,7 @@ def _fit_one(model: ModelConfig, obs, data, grid, path: tuple[str, str], label: 
         return -0.5 * ((theta - prior.mean) / prior.sigma) ** 2 - log_norm
 
     cache: dict[float, float] = {}
+    cmb_means: dict[float, np.ndarray] = {}  # E[a_cmb | d, theta] per unit (U, P), uK_CMB
     failed_evals = []
 
     def log_post(theta: float) -> float:
@@ -153,6 +186,7 @@ def _fit_one(model: ModelConfig, obs, data, grid, path: tuple[str, str], label: 
                 cache[key] = -math.inf
             else:
                 cache[key] = float(np.sum(post.log_evidence)) + log_prior(theta)
+                cmb_means[key] = post.cmb_mean
         return cache[key]
 
     t_hat = maximize_1d(log_post, lo, hi, XATOL * prior.sigma)
@@ -190,21 +224,35 @@ def _fit_one(model: ModelConfig, obs, data, grid, path: tuple[str, str], label: 
             ks.append(k)
     nodes = np.unique(np.clip(t_hat + s2 * np.array(ks, dtype=float), lo, hi))
     lp = np.array([log_post(float(x)) for x in nodes])
+    if not np.all(np.isfinite(lp)):
+        bad = ", ".join(f"{x:.6g}" for x in nodes[~np.isfinite(lp)])
+        raise NumericalError(f"global {name}{label}: units unresolved at the evidence quadrature's nodes {bad}; "
+                             f"the integral over it would be wrong")
+    # the CMB mode of theta's uncertainty (module docstring): sigma_theta dE[a_cmb | d, theta]/dtheta
+    # by central differences at +-sigma_theta (nodes already evaluated), kept inside the support
+    h = min(s2, 0.5 * (t_hat - lo), 0.5 * (hi - t_hat))
+    log_post(t_hat + h), log_post(t_hat - h)
+    ends = [cmb_means.get(round(float(t_hat + sign * h), 12)) for sign in (1, -1)]
+    if any(e is None for e in ends):
+        raise NumericalError(f"global {name}{label}: units unresolved at {t_hat:.6g} +- {h:.3g}, where the CMB's "
+                             f"dependence on it is measured")
+    mode = (ends[0] - ends[1]) * (s2 / (2.0 * h))
     w = np.exp(lp - f0)
     ln_int = math.log(float(np.sum(0.5 * (w[1:] + w[:-1]) * np.diff(nodes))))
     dev = [log_post(t_hat + k * 2 * s2) - f0 + 2.0 for k in (-1, 1)
            if lo <= t_hat + k * 2 * s2 <= hi]
     laplace = log_prior(t_hat) + 0.5 * math.log(2 * math.pi * s2 * s2)
-    return t_hat, {
+    return t_hat, mode, {
         "theta_hat": t_hat, "sigma_theta": s2, "sigma_theta_first_pass": s1,
         "log_posterior_at_prior_mean": log_post(prior.mean),
         "log_posterior_max": f0, "log_evidence_offset": log_prior(t_hat) + ln_int,
         "log_evidence_offset_laplace": laplace, "quadrature_nodes": int(nodes.size),
         "laplace_check_2sigma": dev, "exact_runs": len(cache), "unresolved_evaluations": failed_evals,
+        "cmb_mode_rms_uK": float(np.sqrt(np.mean(mode ** 2))), "cmb_mode_max_uK": float(np.max(np.abs(mode))),
     }
 
 
-def fit_global_regions(model: ModelConfig, obs, grid=None) -> tuple[list[tuple[np.ndarray, ModelConfig]], dict]:
+def fit_global_regions(model: ModelConfig, obs, grid=None) -> tuple[list[GlobalRegion], dict]:
     """The global parameter's marginal posterior maximum in every region, and the models fixed there.
 
     Parameters
@@ -217,10 +265,9 @@ def fit_global_regions(model: ModelConfig, obs, grid=None) -> tuple[list[tuple[n
 
     Returns
     -------
-    regions : list of (units, ModelConfig)
-        Per region with units, in region order: the indices of its units (in the separation's
-        unit order, :func:`fgbias.separation.model.make_geometry`) and ``model`` with the global
-        parameter fixed to that region's ``theta_hat``.
+    regions : list of GlobalRegion
+        Per region with units, in region order: the indices of its units, ``model`` with the
+        global parameter fixed to that region's ``theta_hat``, and its CMB mode.
     info : dict
         JSON-able: the prior, the summed ``log_evidence_offset`` (one integral per
         region), the number of exact runs; with one region its ``theta_hat`` and ``sigma_theta``
@@ -257,12 +304,13 @@ def fit_global_regions(model: ModelConfig, obs, grid=None) -> tuple[list[tuple[n
         idx = np.flatnonzero(region == k)
         label = "" if model.global_nside is None else f" (region {int(k)} of Nside {model.global_nside})"
         sub = data if idx.size == geom.n_units else data.take(idx)
-        t_hat, fit = _fit_one(model, obs, sub, grid, path, label)
-        regions.append((idx, with_value(model, path, t_hat)))
+        t_hat, mode, fit = _fit_one(model, obs, sub, grid, path, label)
+        regions.append(GlobalRegion(idx, with_value(model, path, t_hat), mode))
         fits.append({"region": int(k), "units": int(idx.size), **fit})
     where = "one sky-wide parameter" if model.global_nside is None else "one parameter per region"
     info = {
-        "method": f"marginal posterior maximum of {where} (plug-in; evidence by quadrature over it)",
+        "method": f"marginal posterior maximum of {where} (plug-in map; its uncertainty one CMB covariance mode "
+                  f"per region; evidence by quadrature over it)",
         "parameter": name, "global_nside": model.global_nside,
         "prior": {"mean": prior.mean, "sigma": prior.sigma, "bounds": list(prior.support)},
         "log_evidence_offset": float(sum(f["log_evidence_offset"] for f in fits)),
@@ -293,4 +341,4 @@ def fit_global_params(model: ModelConfig, obs, grid=None) -> tuple[ModelConfig, 
         raise ConfigError("fit_global_params fits one sky-wide value; a model with global_nside "
                           "needs fit_global_regions")
     regions, info = fit_global_regions(model, obs, grid)
-    return regions[0][1], info
+    return regions[0].model, info

@@ -51,18 +51,30 @@ def _to_vector(geom: Geometry, per_unit: np.ndarray) -> np.ndarray:
     return out
 
 
-def _covariance(geom: Geometry, cov: np.ndarray) -> CMBCovariance:
-    """The CMB covariance with its block structure from per-unit blocks (U, P, P)."""
+def _covariance(geom: Geometry, cov: np.ndarray, modes: np.ndarray | None = None) -> CMBCovariance:
+    """The CMB covariance with its block structure from per-unit blocks (U, P, P), and the
+    low-rank ``modes`` (k, 2, npix) in uK_CMB when given."""
     var = _to_vector(geom, np.diagonal(cov, axis1=1, axis2=2).copy()).reshape(2, geom.npix)
     kind = geom.cov_kind
     if kind == "diagonal":
-        return CMBCovariance("diagonal", var)
+        return CMBCovariance("diagonal", var, modes=modes)
     if kind == "pixel2x2":
         qu = np.empty(geom.npix)
         qu[geom.patch_pixels[:, 0]] = cov[:, 0, 1]
-        return CMBCovariance("pixel2x2", var, qu_covariance=qu)
+        return CMBCovariance("pixel2x2", var, qu_covariance=qu, modes=modes)
     blocks = [(geom.elem_index[u].astype(np.int64), cov[u]) for u in range(geom.n_units)]
-    return CMBCovariance("patch", var, blocks=blocks)
+    return CMBCovariance("patch", var, blocks=blocks, modes=modes)
+
+
+def _region_modes(geom: Geometry, regions) -> np.ndarray:
+    """The CMB modes (k, 2, npix), uK_CMB, of k fitted regions (:class:`fgbias.separation.global_fit.GlobalRegion`):
+    each region's ``sigma_theta dE[a_cmb]/dtheta`` on its own pixels, zero elsewhere."""
+    out = np.zeros((len(regions), 2 * geom.npix))
+    for j, g in enumerate(regions):
+        full = np.zeros((geom.n_units, g.mode.shape[-1]))
+        full[g.units] = g.mode
+        out[j] = _to_vector(geom, full)
+    return out.reshape(len(regions), 2, geom.npix)
 
 
 def _param_names(sm: SeparationModel, geom: Geometry) -> list[tuple[str, int, int]]:
@@ -256,7 +268,7 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
             raise ConfigError(f"a global parameter per region (global_nside) needs the exact sampler, not {sampler!r}")
         t0 = time.perf_counter()
         regions, fitted = fit_global_regions(model, obs, grid)
-        model = regions[0][1]
+        model = regions[0].model
         fitted["wall_s"] = time.perf_counter() - t0
     sm, obs_sel = build_model(model, obs, sampler)
     geom = make_geometry(obs_sel.nside, model.nside_beta, model.qu_common)
@@ -264,7 +276,7 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
     data = E.UnitData.build(d, w)
     # (units, model) per region; one part, all units, without regions
     parts = ([(np.arange(geom.n_units), sm)] if regions is None or len(regions) == 1
-             else [(idx, build_model(m, obs, sampler)[0]) for idx, m in regions])
+             else [(g.units, build_model(g.model, obs, sampler)[0]) for g in regions])
     regional = len(parts) > 1
     t_setup = time.perf_counter() - t_start
     timings = {"setup_s": t_setup}
@@ -357,7 +369,9 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
             "cmb_ess_per_s_slowest_pixel": float(np.nanmin(samples.ess["cmb"]) / ch.wall_s),
         })
     cmb_mean = _to_vector(geom, mean_u).reshape(2, geom.npix)
-    product = CMBProduct(mean=cmb_mean, covariance=_covariance(geom, cov_u), mask=obs.mask)
+    # a fitted shared parameter's uncertainty: one mode per region in every hand-off's covariance
+    modes = None if regions is None else _region_modes(geom, regions)
+    product = CMBProduct(mean=cmb_mean, covariance=_covariance(geom, cov_u, modes), mask=obs.mask)
     # the other hand-offs' covariances of the same map (the marginal one is the product's own);
     # with Gibbs they come from the exact grid, as the evidence does
     handoff_cov = {}
@@ -383,7 +397,7 @@ def separate(obs: Observation, model: ModelConfig, sampler: str = "exact", n_sam
                         cov[idx] = h.compute(sm_r, data.take(idx), region_posts[k], ctx)
                     except E.UnresolvedUnits as exc:  # name the unit in the sky's numbering
                         raise E.UnresolvedUnits({int(idx[j]): why for j, why in exc.failed.items()}) from None
-            handoff_cov[name] = _covariance(geom, cov)
+            handoff_cov[name] = _covariance(geom, cov, modes)
         except E.UnresolvedUnits as exc:  # a simulated separation of response_sim
             raise NumericalError(f"hand-off {name}: " + unresolved_message(geom, exc.failed)) from None
     timings["handoffs_s"] = time.perf_counter() - t0

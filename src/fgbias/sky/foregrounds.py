@@ -97,6 +97,21 @@ class PolarizedFraction:
         return np.stack([p * np.cos(2 * self.angle), p * np.sin(2 * self.angle)])
 
 
+def region_mean(values: np.ndarray, nside: int, nside_region: int) -> np.ndarray:
+    """``values`` (npix at ``nside``, RING) replaced in each HEALPix pixel at ``nside_region`` (a region:
+    its NESTED descendants, the regions of :mod:`fgbias.separation.global_fit`) by their plain mean."""
+    import healpy as hp
+
+    from fgbias.errors import ConfigError
+
+    if nside_region > nside:
+        raise ConfigError(f"dust temperature_nside {nside_region} is above the map's Nside {nside}")
+    k2 = (nside // nside_region) ** 2
+    nest = hp.reorder(np.asarray(values, dtype=np.float64), r2n=True)
+    means = nest.reshape(-1, k2).mean(axis=1)
+    return hp.reorder(np.repeat(means, k2), n2r=True)
+
+
 def dust_qu(cfg, templates: Templates, nside: int) -> np.ndarray:
     """The dust Q/U amplitude at 353 GHz under the configured polarization mode."""
     qu, intensity = templates.dust_qu, templates.dust_i
@@ -129,6 +144,8 @@ def build_foregrounds(sim: SimulationConfig, templates: Templates, nside: int) -
         two = dict(t2=d.t2_k, alpha1=d.alpha1, alpha2=d.alpha2, f1=d.f1, q1_over_q2=d.q1_over_q2)
         beta = templates.dust_beta_d1 if d.beta == "d1" else float(d.beta)
         temp = templates.dust_t_d1 if d.temperature_k == "d1" else float(d.temperature_k)
+        if d.temperature_nside is not None:
+            temp = region_mean(temp, nside, d.temperature_nside)
         los = dict(sigma_beta=d.los_sigma_beta, sigma_t_k=d.los_sigma_t_k, points=d.los_points)
         comps.append(ThermalDust(qu=d.amplitude_scale * dqu, model=d.model, beta=beta, temperature_k=temp,
                                  two_component=two, nu0_ghz=d.nu0_ghz, los=los if d.model == "mbb_los" else None))

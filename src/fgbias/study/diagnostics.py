@@ -222,7 +222,8 @@ def diagnose(simdir: Path, sepdir: Path, noise: str, r: float, tau: float = 0.1,
     else:
         keep = _mask_pixels(mask, cmb.shape[-1], nside_of_length(cmb.shape[-1], "CMB map"))
     n = 2 * keep.size
-    z = ((cmb - truth) / np.sqrt(cov.variance))[:, keep].ravel()
+    # the full diagonal: a region's shared-parameter modes (CMBCovariance.modes) included
+    z = ((cmb - truth) / np.sqrt(cov.total_variance()))[:, keep].ravel()
     snr = foreground_snr(Path(simdir))[:, keep].ravel()
     resid = (cmb - truth)[:, keep]
     return {"noise": noise, "r_input": float(r), "tau": float(tau), "n": int(n), "chi2_per_n": chi2,
@@ -230,4 +231,4 @@ def diagnose(simdir: Path, sepdir: Path, noise: str, r: float, tau: float = 0.1,
             "index": index_recovery(Path(simdir), Path(sepdir)), "fit": fit_summary(Path(sepdir)),
             "chi2_per_n_expected_sd": float(np.sqrt(2.0 / n)), "z_mean": float(z.mean()),
             "z2_mean": float(np.mean(z**2)), "residual_ms_uK2": float(np.mean(((cmb - truth)[:, keep]) ** 2)),
-            "noise_mean_var_uK2": float(cov.variance[:, keep].mean()), "z2_bins": residual_bins(z, snr)}
+            "noise_mean_var_uK2": float(cov.total_variance()[:, keep].mean()), "z2_bins": residual_bins(z, snr)}

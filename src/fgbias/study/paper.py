@@ -714,6 +714,9 @@ def validate_config(cfg: StudyConfig) -> None:
         if isinstance(value, bool) or not isinstance(value, int) or value < JOINT_LEAST[key]:
             raise ConfigError(f"joint_options {key} must be an integer >= {JOINT_LEAST[key]}, got {value!r}")
     for cid, case in cases.items():
+        tn = case.simulation.dust.temperature_nside
+        if tn is not None and tn > cfg.nside:
+            raise ConfigError(f"case {cid}: dust temperature_nside {tn} is above the study's Nside {cfg.nside}")
         # a parameter per region (fgbias.separation.global_fit): regions hold whole index patches,
         # and each region has its own model, so the exact sampler and no joint posterior
         g = case.model.global_nside
