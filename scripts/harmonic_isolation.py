@@ -18,39 +18,26 @@ Units: r dimensionless, maps uK_CMB.
 from __future__ import annotations
 
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from fgbias.io import read_map
 from fgbias.likelihood.harmonic import harmonic_r_shift
 from fgbias.likelihood.residual import mean_covariance, residual_r_shift
-from fgbias.products import CMBCovariance, covariance_filename, read_cmb_mean, read_covariance
-from fgbias.study.cache import ResultCache
-from fgbias.study.paper import build_tasks
-from fgbias.study.studyfile import load_study
+from fgbias.products import CMBCovariance
+from fgbias.study.cells import cell_folders, read_realization
 
 
 def main(folder: str, cells: list[str]) -> None:
-    out = Path(folder)
-    cfg = load_study(out / "study.resolved.toml")
-    _, all_cells = build_tasks(cfg)
-    cache = ResultCache(out / "cache")
     print("| case | r_in | pixel Δr | pixel Δr, uniform noise | harmonic Δr | pixel σ(r) | pixel σ(r), uniform | harmonic σ(r) |")
     print("|---|---|---|---|---|---|---|---|")
     for spec in cells:
         case, r = spec.split(":")
-        mine = [c for c in all_cells if c.case == case and abs(c.r - float(r)) < 1e-12]
-        res, covs = [], []
-        for c in mine:
-            sep = cache.load(c.separate.key).path / "separation"
-            truth = read_map(cache.load(c.simulate.key).path / "sim" / "truth" / "cmb.fits").maps
-            res.append(read_cmb_mean(sep / "cmb_mean.fits") - truth)
-            covs.append(read_covariance(sep / covariance_filename("response")))
-        mask = read_map(sep / "mask.fits", fields=(0,), unit="dimensionless").maps[0]
+        reals = [read_realization(sim, sep, "response") for sim, sep in cell_folders(Path(folder), case, float(r))]
+        res = np.array([x.residual for x in reals])
+        covs = [x.covariance for x in reals]
+        mask = reals[0].mask
         keep = mask > 0.5
-        res = np.array(res)
         var = float(np.mean(mean_covariance(covs).variance[:, keep]))
         uniform = CMBCovariance("diagonal", np.full_like(covs[0].variance, var))
         p = residual_r_shift(res, covs, mask, r=float(r))

@@ -120,6 +120,14 @@ def test_coherent_residual_output(ensemble):
         truth = read_map(cache.load(c.simulate.key).path / "sim" / "truth" / "cmb.fits").maps
         res.append(read_cmb_mean(sep / "cmb_mean.fits") - truth)
         covs.append(read_covariance(sep / "cmb_cov_response.h5"))
+    # the research scripts' reader (fgbias.study.cells) finds the same realizations in order
+    from fgbias.study.cells import cell_folders, read_realization
+
+    found = cell_folders(out, "1", 0.1)
+    assert [sep for _, sep in found] == [cache.load(c.separate.key).path / "separation"
+                                         for c in sorted(mine, key=lambda c: c.realization)]
+    assert np.array_equal(read_realization(*found[0], "response").covariance.variance,
+                          read_covariance(found[0][1] / "cmb_cov_response.h5").variance)
     entry = cache.load(mine[0].residual.key)
     written = read_map(entry.path / "residual" / "residual_mean.fits").maps
     assert np.allclose(written, np.mean(res, axis=0), rtol=0, atol=1e-12)

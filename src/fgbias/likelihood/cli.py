@@ -262,7 +262,8 @@ def _inputs_record(sepdir: Path, mpath: Path, noise: str, cov, lik, regularizati
                    a_lens: float) -> dict:
     """The summary's ``inputs``: where the map, mask and covariance came from, and the sizes."""
     return {"sepdir": str(Path(sepdir).resolve()), "mask": str(Path(mpath).resolve()),
-            "noise": noise, "covariance_kind": cov.kind, "n_pixels": int(lik.pixels.size), "n": int(lik.n),
+            "noise": noise, "covariance_kind": cov.kind, "covariance_modes": cov.n_modes,
+            "n_pixels": int(lik.pixels.size), "n": int(lik.n),
             "nside": int(lik.nside), "regularization_uK2": float(regularization),
             "exact_dense": bool(dense), "a_lens": float(a_lens)}
 

@@ -197,7 +197,9 @@ class SeparationResult:
             "model": self._model_description(),
             "geometry": {"nside": self.geometry.nside, "nside_beta": self.geometry.nside_beta,
                          "qu_common": self.geometry.qu_common, "n_units": self.geometry.n_units,
-                         "elements_per_unit": self.geometry.n_elem, "covariance_kind": self.cmb.covariance.kind},
+                         "elements_per_unit": self.geometry.n_elem, "covariance_kind": self.cmb.covariance.kind,
+                         # a fitted shared parameter's uncertainty: one mode per region (fgbias.products)
+                         "covariance_modes": self.cmb.covariance.n_modes},
             "parameters": {k: {"unit": u, "mean_of_map": float(np.mean(self.beta_mean[k])),
                                "median_std": float(np.median(self.beta_std[k]))}
                            for k, u in self.param_units.items()},

@@ -270,10 +270,9 @@ def residual_task(params: dict, inputs: dict[str, Path], workdir: Path) -> dict:
     (:func:`fgbias.likelihood.harmonic.harmonic_r_shift`).
     """
     from fgbias.errors import FgbiasError
-    from fgbias.io import read_map, write_map
-    from fgbias.likelihood.cli import simulation_a_lens
+    from fgbias.io import write_map
     from fgbias.likelihood.residual import residual_r_shift
-    from fgbias.products import covariance_filename, read_cmb_mean, read_covariance
+    from fgbias.study.cells import read_realization
     from fgbias.units import MAP_UNIT
 
     folders = [Path(p) for p in inputs.values()]
@@ -282,16 +281,14 @@ def residual_task(params: dict, inputs: dict[str, Path], workdir: Path) -> dict:
                           f"{len(folders)} inputs")
     residuals, covs, mask, a_lens = [], [], None, None
     for sim, sep in zip(folders[0::2], folders[1::2]):
-        sepdir = sep / "separation"
-        truth = read_map(sim / "sim" / "truth" / "cmb.fits", to_unit=MAP_UNIT).maps
-        residuals.append(read_cmb_mean(sepdir / "cmb_mean.fits") - truth)
-        covs.append(read_covariance(sepdir / covariance_filename(params["noise"])))
-        m = read_map(sepdir / "mask.fits", fields=(0,), unit="dimensionless").maps[0]
-        a = simulation_a_lens(sepdir)[0]
+        one = read_realization(sim, sep / "separation", params["noise"])
+        residuals.append(one.residual)
+        covs.append(one.covariance)
         if mask is None:
-            mask, a_lens = m, a
-        elif not np.array_equal(m, mask) or a != a_lens:
-            raise FgbiasError(f"{sepdir} has another mask or A_lens than the first realization: no common residual")
+            mask, a_lens = one.mask, one.a_lens
+        elif not np.array_equal(one.mask, mask) or one.a_lens != a_lens:
+            raise FgbiasError(f"{sep / 'separation'} has another mask or A_lens than the first realization: "
+                              f"no common residual")
     res = np.array(residuals)
     out = Path(workdir) / "residual"
     out.mkdir()

@@ -1,0 +1,73 @@
+"""Isolate what the fitted shared parameter's covariance modes do to r (issue 22, item 6).
+
+A spectral parameter fitted per region (``ModelConfig.global_nside``) or sky-wide enters the
+CMB covariance as one mode per region (``CMBCovariance.modes``; fgbias.separation.global_fit).
+For chosen (case, input r) cells of a finished study folder this recomputes each realization's r
+likelihood twice on the same map, swapping that one ingredient:
+
+1. the hand-off covariance as the separation wrote it (what the study's tables report);
+2. the same covariance without its modes (the plug-in posterior at theta_hat).
+
+and prints, as mean +- standard error over the realizations: the posterior mean of r, its
+posterior sigma, the ML r, and chi2/n of the map under S(r_in) + N.  A cell with a baseline on the
+same skies (CASE:R:BASELINE) also gets the bias (r - r_baseline) / sigma, per realization then
+averaged, for both.
+
+Usage: python scripts/mode_isolation.py STUDY_DIR CASE:R[:BASELINE] [...] [--noise NAME]
+Reads the study's cache (fgbias.study.cells); writes nothing; prints a markdown table.
+Units: r dimensionless, maps uK_CMB.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from fgbias.likelihood import PixelLikelihood
+from fgbias.study.cells import cell_folders, read_realization
+
+
+def _curves(study: Path, case: str, r: float, noise: str) -> list[tuple[dict, dict, float, float, int]]:
+    out = []
+    for sim, sep in cell_folders(study, case, r):
+        x = read_realization(sim, sep, noise)
+        per = []
+        for cov in (x.covariance, replace(x.covariance, modes=None)):
+            lik = PixelLikelihood(x.cmb, cov, x.mask, a_lens=x.a_lens)
+            per.append((lik.r_curve().summary(), float(np.ravel(lik.chi2(r=r))[0])))
+        out.append((per[0][0], per[1][0], per[0][1], per[1][1], x.covariance.n_modes))
+    return out
+
+
+def _ms(values) -> str:
+    v = np.asarray(values, dtype=float)
+    return f"{v.mean():.5f} ± {v.std(ddof=1) / math.sqrt(v.size):.5f}"
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("study")
+    ap.add_argument("cells", nargs="+")
+    ap.add_argument("--noise", default="response")
+    a = ap.parse_args(argv)
+    study = Path(a.study)
+    print("| case | r_in | modes | covariance | r (mean) | σ(r) | ML r | χ²/n at r_in | bias (σ) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for spec in a.cells:
+        case, r, *base = spec.split(":")
+        rows = _curves(study, case, float(r), a.noise)
+        ref = [b[0] for b in _curves(study, base[0], float(r), a.noise)] if base else None
+        for j, label in enumerate(("with its modes", "without (plug-in)")):
+            s = [row[j] for row in rows]
+            bias = (_ms([(x["mean"] - b["mean"]) / x["sigma"] for x, b in zip(s, ref)]) if ref else "—")
+            print(f"| {case} | {r} | {rows[0][4]} | {label} | {_ms([x['mean'] for x in s])} | "
+                  f"{_ms([x['sigma'] for x in s])} | {_ms([x['ml'] for x in s])} | "
+                  f"{_ms([row[2 + j] for row in rows])} | {bias} |")
+
+
+if __name__ == "__main__":
+    main()
