@@ -164,10 +164,9 @@ def _fit_one(model: ModelConfig, obs, data, grid, path: tuple[str, str], label: 
     prior: Prior = getattr(getattr(model, path[0]), path[1])
     lo, hi = prior.support
     # the prior's normalization over its support, as the unit priors are normalized
-    from scipy.special import ndtr
+    from fgbias.separation.model import log_truncated_normal_norm
 
-    log_norm = math.log(prior.sigma * math.sqrt(2 * math.pi)) + math.log(
-        ndtr((hi - prior.mean) / prior.sigma) - ndtr((lo - prior.mean) / prior.sigma))
+    log_norm = float(log_truncated_normal_norm(prior.mean, prior.sigma, lo, hi))
 
     def log_prior(theta: float) -> float:
         return -0.5 * ((theta - prior.mean) / prior.sigma) ** 2 - log_norm

@@ -337,6 +337,13 @@ def make_geometry(nside: int, nside_beta: int | None, qu_common: bool) -> Geomet
     return Geometry(nside, nb, bool(qu_common), patch_pixels, unit_patch, unit_stokes, elem)
 
 
+def log_truncated_normal_norm(mean, sigma, lo, hi):
+    """``ln(sigma sqrt(2 pi) [Phi((hi - mean)/sigma) - Phi((lo - mean)/sigma)])`` elementwise: the log
+    normalization of a Gaussian prior truncated to its support ``[lo, hi]`` (same units as ``mean``)."""
+    mass = ndtr((np.asarray(hi) - mean) / sigma) - ndtr((np.asarray(lo) - mean) / sigma)
+    return np.log(sigma) + 0.5 * np.log(2.0 * np.pi) + np.log(mass)
+
+
 @dataclass(frozen=True)
 class SeparationModel:
     """A :class:`ModelConfig` resolved against the channels of the data.
@@ -429,9 +436,7 @@ class SeparationModel:
         if not self.free:
             return 0.0
         lo, hi = self.support.T
-        mu, sig = self.prior_mean, self.prior_sigma
-        mass = ndtr((hi - mu) / sig) - ndtr((lo - mu) / sig)
-        return float(np.sum(np.log(sig) + 0.5 * np.log(2.0 * np.pi) + np.log(mass)))
+        return float(np.sum(log_truncated_normal_norm(self.prior_mean, self.prior_sigma, lo, hi)))
 
     def log_prior(self, theta: np.ndarray) -> np.ndarray:
         """Normalized log prior density of ``theta`` (..., D); -inf outside the bounds."""
