@@ -9,7 +9,10 @@ likelihood twice on the same map, swapping that one ingredient:
 2. the same covariance without its modes (the plug-in posterior at theta_hat).
 
 and prints, as mean +- standard error over the realizations: the posterior mean of r, its
-posterior sigma, the ML r, and chi2/n of the map under S(r_in) + N.  A cell with a baseline on the
+posterior sigma, the ML r, and chi2/n of the map under S(r_in) + N; and once per cell the Fisher
+sigma(r) at r_in of the realizations' mean covariance (free of the estimate's scatter: at r_in = 0
+the posterior sigma grows with the r each map gives) and the r shift its coherent residual
+predicts (fgbias.likelihood.residual.residual_r_shift).  A cell with a baseline on the
 same skies (CASE:R:BASELINE) also gets the bias (r - r_baseline) / sigma, per realization then
 averaged, for both.
 
@@ -28,19 +31,24 @@ from pathlib import Path
 import numpy as np
 
 from fgbias.likelihood import PixelLikelihood
+from fgbias.likelihood.residual import residual_r_shift
 from fgbias.study.cells import cell_folders, read_realization
 
 
-def _curves(study: Path, case: str, r: float, noise: str) -> list[tuple[dict, dict, float, float, int]]:
-    out = []
-    for sim, sep in cell_folders(study, case, r):
-        x = read_realization(sim, sep, noise)
+def _curves(study: Path, case: str, r: float, noise: str) -> tuple[list[tuple[dict, dict, float, float, int]], list]:
+    out, ensemble = [], []
+    reals = [read_realization(sim, sep, noise) for sim, sep in cell_folders(study, case, r)]
+    for x in reals:
         per = []
         for cov in (x.covariance, replace(x.covariance, modes=None)):
             lik = PixelLikelihood(x.cmb, cov, x.mask, a_lens=x.a_lens)
             per.append((lik.r_curve().summary(), float(np.ravel(lik.chi2(r=r))[0])))
         out.append((per[0][0], per[1][0], per[0][1], per[1][1], x.covariance.n_modes))
-    return out
+    res = np.array([x.residual for x in reals])
+    for strip in (False, True):
+        covs = [replace(x.covariance, modes=None) if strip else x.covariance for x in reals]
+        ensemble.append(residual_r_shift(res, covs, reals[0].mask, r=r, a_lens=reals[0].a_lens))
+    return out, ensemble
 
 
 def _ms(values) -> str:
@@ -55,18 +63,20 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--noise", default="response")
     a = ap.parse_args(argv)
     study = Path(a.study)
-    print("| case | r_in | modes | covariance | r (mean) | σ(r) | ML r | χ²/n at r_in | bias (σ) |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| case | r_in | modes | covariance | r (mean) | σ(r) | ML r | χ²/n at r_in | bias (σ) "
+          "| Fisher σ(r) at r_in | residual's Δr |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for spec in a.cells:
         case, r, *base = spec.split(":")
-        rows = _curves(study, case, float(r), a.noise)
-        ref = [b[0] for b in _curves(study, base[0], float(r), a.noise)] if base else None
+        rows, ens = _curves(study, case, float(r), a.noise)
+        ref = [b[0] for b in _curves(study, base[0], float(r), a.noise)[0]] if base else None
         for j, label in enumerate(("with its modes", "without (plug-in)")):
             s = [row[j] for row in rows]
             bias = (_ms([(x["mean"] - b["mean"]) / x["sigma"] for x, b in zip(s, ref)]) if ref else "—")
             print(f"| {case} | {r} | {rows[0][4]} | {label} | {_ms([x['mean'] for x in s])} | "
                   f"{_ms([x['sigma'] for x in s])} | {_ms([x['ml'] for x in s])} | "
-                  f"{_ms([row[2 + j] for row in rows])} | {bias} |")
+                  f"{_ms([row[2 + j] for row in rows])} | {bias} | {ens[j]['fisher_sigma_r']:.6f} | "
+                  f"{ens[j]['delta_r']:+.6f} |")
 
 
 if __name__ == "__main__":

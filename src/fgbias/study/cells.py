@@ -68,7 +68,11 @@ def read_realization(simdir: Path, sepdir: Path, handoff: str) -> Realization:
 
 def cell_folders(study_dir: Path, case: str, r: float) -> list[tuple[Path, Path]]:
     """(simulation folder, separation folder) of every realization of one (case, input r) of the
-    finished study in ``study_dir`` (its ``study.resolved.toml`` and ``cache/``), in realization order."""
+    finished study in ``study_dir`` (its ``study.resolved.toml`` and ``cache/``), in realization order.
+
+    Tasks are found by their keys, which hash the code: read a study with the commit that made it
+    (its ``provenance.json``), else the tasks are reported missing.
+    """
     from fgbias.errors import ConfigError
     from fgbias.study.cache import ResultCache
     from fgbias.study.paper import build_tasks
@@ -80,4 +84,11 @@ def cell_folders(study_dir: Path, case: str, r: float) -> list[tuple[Path, Path]
     mine = sorted((c for c in cells if c.case == case and abs(c.r - float(r)) < 1e-12), key=lambda c: c.realization)
     if not mine:
         raise ConfigError(f"{study_dir}: no cell of case {case} at input r {r:g}")
-    return [(cache.load(c.simulate.key).path, cache.load(c.separate.key).path / "separation") for c in mine]
+    out = []
+    for c in mine:
+        sim, sep = cache.load(c.simulate.key), cache.load(c.separate.key)
+        if sim is None or sep is None:
+            raise ConfigError(f"{study_dir}: the tasks of {c.separate.name} are not in its cache; was the study made "
+                              f"by another commit? (provenance.json names it)")
+        out.append((sim.path, sep.path / "separation"))
+    return out
