@@ -25,7 +25,8 @@ import numpy as np
 from fgbias.likelihood.harmonic import harmonic_r_shift
 from fgbias.likelihood.residual import mean_covariance, residual_r_shift
 from fgbias.products import CMBCovariance
-from fgbias.study.cells import cell_folders, read_realization
+from fgbias.study.cells import read_realization
+from fgbias.study.studyfile import cell_folders
 
 
 def main(folder: str, cells: list[str]) -> None:

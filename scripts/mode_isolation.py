@@ -32,7 +32,8 @@ import numpy as np
 
 from fgbias.likelihood import PixelLikelihood
 from fgbias.likelihood.residual import residual_r_shift
-from fgbias.study.cells import cell_folders, read_realization
+from fgbias.study.cells import read_realization
+from fgbias.study.studyfile import cell_folders
 
 
 def _curves(study: Path, case: str, r: float, noise: str) -> tuple[list[tuple[dict, dict, float, float, int]], list]:

@@ -65,7 +65,8 @@ def test_global_fit_against_a_brute_force_scan() -> None:
     from fgbias.separation.global_fit import fit_global_regions
 
     model, obs = _model(), _sky(0)
-    fixed, info = fit_global_params(model, obs)
+    regions, info = fit_global_regions(model, obs)  # what fit_global_params returns, with the mode
+    fixed = regions[0].model
     t, s = info["theta_hat"], info["sigma_theta"]
     assert fixed.synchrotron.curvature == pytest.approx(t, rel=1e-15) and fixed.global_params == []
     grid = t + s * np.linspace(-5, 5, 41)
@@ -78,7 +79,7 @@ def test_global_fit_against_a_brute_force_scan() -> None:
     tw /= tw.sum()
     dev = (means - tw @ means) * np.sqrt(tw)[:, None]
     u_svd, sv, vt = np.linalg.svd(dev, full_matrices=False)
-    mode = fit_global_regions(model, obs)[0][0].mode.ravel()
+    mode = regions[0].mode.ravel()
     assert float(np.sum(sv**2)) == pytest.approx(float(mode @ mode), rel=0.03)  # the trace
     assert sv[1] ** 2 < 1e-3 * sv[0] ** 2  # rank one: the map is linear in theta across the posterior
     assert abs(float(vt[0] @ mode)) / np.linalg.norm(mode) > 0.999  # its direction

@@ -121,7 +121,8 @@ def test_coherent_residual_output(ensemble):
         res.append(read_cmb_mean(sep / "cmb_mean.fits") - truth)
         covs.append(read_covariance(sep / "cmb_cov_response.h5"))
     # the research scripts' reader (fgbias.study.cells) finds the same realizations in order
-    from fgbias.study.cells import cell_folders, read_realization
+    from fgbias.study.cells import read_realization
+    from fgbias.study.studyfile import cell_folders
 
     found = cell_folders(out, "1", 0.1)
     assert [sep for _, sep in found] == [cache.load(c.separate.key).path / "separation"

@@ -83,6 +83,8 @@ QUAD_HALF = 6
 QUAD_DECAY = 12.0
 #: ... but no further than this many sigma_theta (a width that far off is an error).
 QUAD_MAX = 30
+
+
 @dataclass(frozen=True)
 class GlobalRegion:
     """One region's fit: its units, the model fixed at its ``theta_hat``, and its CMB mode.

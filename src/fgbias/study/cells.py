@@ -1,8 +1,8 @@
 """One realization's separated map, its input CMB and covariance, read back from the study's folders.
 
 The study's residual stage (:func:`fgbias.study.stages.residual_task`) and the research scripts
-that reread a finished study (``scripts/harmonic_isolation.py``, ``scripts/mode_isolation.py``)
-read the same files: the simulation's ``sim/truth/cmb.fits`` and the separation's
+that reread a finished study (``scripts/harmonic_isolation.py``, ``scripts/mode_isolation.py``,
+through :func:`fgbias.study.studyfile.cell_folders`) read the same files: the simulation's ``sim/truth/cmb.fits`` and the separation's
 ``cmb_mean.fits``, hand-off covariance and ``mask.fits``.  Maps are Q, U in uK_CMB (RING); the
 covariance in uK_CMB^2 (:mod:`fgbias.products`).
 """
@@ -16,7 +16,7 @@ import numpy as np
 
 from fgbias.products import CMBCovariance
 
-__all__ = ["Realization", "read_realization", "cell_folders"]
+__all__ = ["Realization", "read_realization"]
 
 
 @dataclass(frozen=True)
@@ -64,31 +64,3 @@ def read_realization(simdir: Path, sepdir: Path, handoff: str) -> Realization:
         covariance=read_covariance(sepdir / covariance_filename(handoff)),
         mask=read_map(sepdir / "mask.fits", fields=(0,), unit="dimensionless").maps[0],
         a_lens=simulation_a_lens(sepdir)[0])
-
-
-def cell_folders(study_dir: Path, case: str, r: float) -> list[tuple[Path, Path]]:
-    """(simulation folder, separation folder) of every realization of one (case, input r) of the
-    finished study in ``study_dir`` (its ``study.resolved.toml`` and ``cache/``), in realization order.
-
-    Tasks are found by their keys, which hash the code: read a study with the commit that made it
-    (its ``provenance.json``), else the tasks are reported missing.
-    """
-    from fgbias.errors import ConfigError
-    from fgbias.study.cache import ResultCache
-    from fgbias.study.paper import build_tasks
-    from fgbias.study.studyfile import load_study
-
-    study_dir = Path(study_dir)
-    _, cells = build_tasks(load_study(study_dir / "study.resolved.toml"))
-    cache = ResultCache(study_dir / "cache")
-    mine = sorted((c for c in cells if c.case == case and abs(c.r - float(r)) < 1e-12), key=lambda c: c.realization)
-    if not mine:
-        raise ConfigError(f"{study_dir}: no cell of case {case} at input r {r:g}")
-    out = []
-    for c in mine:
-        sim, sep = cache.load(c.simulate.key), cache.load(c.separate.key)
-        if sim is None or sep is None:
-            raise ConfigError(f"{study_dir}: the tasks of {c.separate.name} are not in its cache; was the study made "
-                              f"by another commit? (provenance.json names it)")
-        out.append((sim.path, sep.path / "separation"))
-    return out

@@ -90,7 +90,8 @@ from fgbias.errors import ConfigError
 from fgbias.study.paper import StudyConfig, quick_config, resolve_cases, validate_config
 from fgbias.study.studyformat import FORMAT, KEYS, SECTIONS, SEPARATION_OPTIONS, Key, study_toml
 
-__all__ = ["BUILTIN_STUDIES", "FORMAT", "KEYS", "load_study", "study_config", "study_from_dict", "study_toml"]
+__all__ = ["BUILTIN_STUDIES", "FORMAT", "KEYS", "cell_folders", "load_study", "study_config", "study_from_dict",
+           "study_toml"]
 
 
 def _builtin_names() -> tuple[str, ...]:
@@ -350,3 +351,27 @@ def study_config(study: str | Path = "paper", quick: bool = False, **overrides) 
     return dataclasses.replace(cfg, **given) if given else cfg
 
 
+def cell_folders(study_dir: Path, case: str, r: float) -> list[tuple[Path, Path]]:
+    """(simulation folder, separation folder) of every realization of one (case, input r) of the
+    finished study in ``study_dir`` (its ``study.resolved.toml`` and ``cache/``), in realization order.
+
+    Tasks are found by their keys, which hash the code: read a study with the commit that made it
+    (its ``provenance.json``), else the tasks are reported missing.
+    """
+    from fgbias.study.cache import ResultCache
+    from fgbias.study.paper import build_tasks
+
+    study_dir = Path(study_dir)
+    _, cells = build_tasks(load_study(study_dir / "study.resolved.toml"))
+    cache = ResultCache(study_dir / "cache")
+    mine = sorted((c for c in cells if c.case == case and abs(c.r - float(r)) < 1e-12), key=lambda c: c.realization)
+    if not mine:
+        raise ConfigError(f"{study_dir}: no cell of case {case} at input r {r:g}")
+    out = []
+    for c in mine:
+        sim, sep = cache.load(c.simulate.key), cache.load(c.separate.key)
+        if sim is None or sep is None:
+            raise ConfigError(f"{study_dir}: the tasks of {c.separate.name} are not in its cache; was the study made "
+                              f"by another commit? (provenance.json names it)")
+        out.append((sim.path, sep.path / "separation"))
+    return out
