@@ -177,8 +177,12 @@ def _fit_one(model: ModelConfig, obs, data, grid, path: tuple[str, str], label: 
     cmb_means: dict[float, np.ndarray] = {}  # E[a_cmb | d, theta] per unit (U, P), uK_CMB
     failed_evals = []
 
+    def key_of(theta: float) -> float:
+        # evaluations are cached at theta rounded to 12 decimals (the same node, however computed)
+        return round(float(theta), 12)
+
     def log_post(theta: float) -> float:
-        key = round(float(theta), 12)
+        key = key_of(theta)
         if key not in cache:
             sm, _ = build_model(with_value(model, path, theta), obs)
             post = E.run_exact(sm, data, grid, strict=False)
@@ -232,8 +236,10 @@ def _fit_one(model: ModelConfig, obs, data, grid, path: tuple[str, str], label: 
     # the CMB mode of theta's uncertainty (module docstring): sigma_theta dE[a_cmb | d, theta]/dtheta
     # by central differences at +-sigma_theta (nodes already evaluated), kept inside the support
     h = min(s2, 0.5 * (t_hat - lo), 0.5 * (hi - t_hat))
-    log_post(t_hat + h), log_post(t_hat - h)
-    ends = [cmb_means.get(round(float(t_hat + sign * h), 12)) for sign in (1, -1)]
+    ends = []
+    for t in (t_hat + h, t_hat - h):
+        log_post(t)  # already evaluated unless h was shortened by the support
+        ends.append(cmb_means.get(key_of(t)))
     if any(e is None for e in ends):
         raise NumericalError(f"global {name}{label}: units unresolved at {t_hat:.6g} +- {h:.3g}, where the CMB's "
                              f"dependence on it is measured")

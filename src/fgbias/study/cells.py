@@ -2,8 +2,9 @@
 
 The study's residual stage (:func:`fgbias.study.stages.residual_task`) and the research scripts
 that reread a finished study (``scripts/harmonic_isolation.py``, ``scripts/mode_isolation.py``,
-through :func:`fgbias.study.studyfile.cell_folders`) read the same files: the simulation's ``sim/truth/cmb.fits`` and the separation's
-``cmb_mean.fits``, hand-off covariance and ``mask.fits``.  Maps are Q, U in uK_CMB (RING); the
+through :func:`fgbias.study.studyfile.cell_folders`) read the same files: the simulation's
+``sim/truth/cmb.fits`` and the separation's ``cmb_mean.fits``, hand-off covariance and
+``mask.fits``.  Maps are Q, U in uK_CMB (RING); the
 covariance in uK_CMB^2 (:mod:`fgbias.products`).
 """
 
