@@ -13,7 +13,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from fgbias import config
+from fgbias import config, units
 from fgbias.config import CASE_ORDER, EXTRA_CASES, FUTURE_CASES, Prior, case_from_dict, case_ids, dump_toml, get_case, load_toml, with_overrides
 from fgbias.errors import ConfigError
 from fgbias.instrument import combine, instrument_from_dict, load_instrument, preset_names
@@ -182,6 +182,26 @@ def test_presets() -> None:
     assert wk.sigma_pix(8) == pytest.approx(0.7, rel=1e-12)
     f3 = combine(["planck", "wmap_k", "cbass"])
     assert [c.name for c in f3.channels][:2] == ["CBASS", "WMAP_K"]  # sorted by frequency
+
+
+@pytest.mark.parametrize("preset,top_ghz", [("litebird_hft500", 500.0), ("litebird_hft600", 600.0)])
+def test_extended_litebird_presets_follow_their_rule(preset, top_ghz) -> None:
+    """The extended presets are the baseline's bands with the rule of docs/choices.md applied,
+    recomputed here from the ``litebird`` preset: bands above 195 GHz at 195 (nu/195)^s GHz with
+    s = ln(top/195)/ln(402/195), the same depth in uK_RJ arcmin, the beam as 1/nu."""
+    base, ext = load_instrument("litebird"), load_instrument(preset)
+    assert len(ext.channels) == len(base.channels) == 15
+    s = np.log(top_ghz / 195.0) / np.log(402.0 / 195.0)
+    for b, e in zip(base.channels, ext.channels):
+        if b.freq_ghz <= 195.0:
+            assert e == b
+            continue
+        nu = 195.0 * (b.freq_ghz / 195.0) ** s
+        assert e.freq_ghz == pytest.approx(nu, abs=0.05)  # the file rounds to 0.1 GHz
+        assert e.fwhm_arcmin == pytest.approx(b.fwhm_arcmin * b.freq_ghz / e.freq_ghz, abs=0.05)
+        rj = e.depth_uk_arcmin * units.cmb_to_rj(e.freq_ghz)
+        assert rj == pytest.approx(b.depth_uk_arcmin * units.cmb_to_rj(b.freq_ghz), rel=1e-4)
+    assert ext.channels[-1].freq_ghz == top_ghz
 
 
 def test_user_instrument_toml(tmp_path) -> None:
