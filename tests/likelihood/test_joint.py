@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 from scipy.integrate import trapezoid
 
+from fgbias.errors import FgbiasError
 from fgbias.likelihood import joint as J
 
 
@@ -188,6 +189,30 @@ def test_bad_problems_are_refused():
         J.run_joint(prob, n_iter=1)
 
 
+def test_a_fitted_sky_wide_parameter_is_refused():
+    """A separation that fitted T_d or a curvature sky-wide holds it fixed in its grids: the chain
+    would ignore its uncertainty, so problem_from_separation refuses it with one line."""
+    from types import SimpleNamespace
+
+    fitted = SimpleNamespace(cmb=SimpleNamespace(mask=np.ones(12, bool)), posterior=object(), unit_data=object(),
+                             diagnostics={"global_params": {"parameter": "dust_temperature_k"}})
+    with pytest.raises(FgbiasError, match="holds the fitted dust_temperature_k at its best value"):
+        J.problem_from_separation(fitted)
+    assert J.joint_refusal([]) is None
+
+
+def test_a_fitted_sky_wide_parameter_is_refused():
+    """A separation that fitted T_d or a curvature sky-wide holds it fixed in its grids: the chain
+    would ignore its uncertainty, so problem_from_separation refuses it with one line."""
+    from types import SimpleNamespace
+
+    fitted = SimpleNamespace(cmb=SimpleNamespace(mask=np.ones(12, bool)), posterior=object(), unit_data=object(),
+                             diagnostics={"global_params": {"parameter": "dust_temperature_k"}})
+    with pytest.raises(FgbiasError, match="holds the fitted dust_temperature_k at its best value"):
+        J.problem_from_separation(fitted)
+    assert J.joint_refusal([]) is None
+
+
 def _run(argv, capsys):
     from fgbias.cli import main
 
@@ -214,5 +239,15 @@ def test_joint_command_writes_its_outputs_and_refuses_bad_input(tmp_path, capsys
         code, cap = _run(["joint", sim, "--out", target, *bad], capsys)
         assert code == 2 and what in cap.err and len(cap.err.strip().splitlines()) == 1
         assert not target.exists()
+    # a fitted sky-wide parameter would be held at its best value: refused before the separation
+    target = tmp_path / "fitted"
+    code, cap = _run(["joint", sim, "--case", "Cc", "--out", target], capsys)
+    assert code == 2 and "synchrotron_curvature" in cap.err and len(cap.err.strip().splitlines()) == 1
+    assert not target.exists()
+    # a fitted sky-wide parameter would be held at its best value: refused before the separation
+    target = tmp_path / "fitted"
+    code, cap = _run(["joint", sim, "--case", "Cc", "--out", target], capsys)
+    assert code == 2 and "synchrotron_curvature" in cap.err and len(cap.err.strip().splitlines()) == 1
+    assert not target.exists()
     code, cap = _run(["joint", sim, "--out", out], capsys)  # exists, no --overwrite
     assert code == 2 and (out / "r_summary.json").exists()

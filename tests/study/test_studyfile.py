@@ -299,15 +299,17 @@ def test_builtin_future_loads_and_validates():
 
 def test_a_parameter_per_region_is_checked_before_anything_runs(monkeypatch):
     """A case with global_nside (one value per region): regions finer than the map, another
-    sampler or the joint posterior are refused by the study's validation, with one line."""
+    sampler or the joint posterior (also for a sky-wide fit) are refused by the study's
+    validation, with one line."""
     from fgbias.errors import ConfigError
 
     cfg = quick_config(cases=("1", "VT2"), instrument=("litebird",))
     validate_config(cfg)
     with pytest.raises(ConfigError, match="set sampler"):
         validate_config(quick_config(cases=("1", "VT2"), sampler="gibbs", samples=10))
-    with pytest.raises(ConfigError, match="one model for the sky"):
-        validate_config(quick_config(cases=("1", "VT2"), joint=True))
+    for fitted in ("VT2", "Cc"):  # per region or sky-wide: the joint chain would hold it fixed
+        with pytest.raises(ConfigError, match=f"case {fitted}: the joint posterior holds the fitted"):
+            validate_config(quick_config(cases=("1", fitted), joint=True))
     vt2 = get_case("VT2")
     fine = vt2.model_copy(update={"model": vt2.model.model_copy(update={"global_nside": 16})})  # above Nside 8
     from fgbias.study import paper

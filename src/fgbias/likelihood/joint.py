@@ -380,6 +380,19 @@ def _chain_diagnostics(cond_mean: np.ndarray) -> dict:
 
 
 # --------------------------------------------------------------------------- from the pipeline
+def joint_refusal(global_params) -> str | None:
+    """Why the joint posterior refuses a model that fits sky-wide parameters, or None.
+
+    A fitted T_d or curvature (``model.global_params``, fgbias.separation.global_fit) is held at its
+    best value in the exact grids the chain draws from; its uncertainty would be lost silently (the
+    hand-offs carry it as the covariance's modes instead).
+    """
+    if not global_params:
+        return None
+    return (f"the joint posterior holds the fitted {', '.join(global_params)} at its best value and would "
+            f"ignore its uncertainty: use the hand-offs (they carry it as covariance modes)")
+
+
 def build_problem(sm, data, post, geom, pixels: np.ndarray, tau: float = 0.1, lmax: int | None = None,
                   regularization: float = 0.0, a_lens: float = 1.0) -> JointProblem:
     """The :class:`JointProblem` of an exact separation (model, unit data, posterior, geometry).
@@ -436,6 +449,9 @@ def problem_from_separation(result, mask: np.ndarray | None = None, tau: float =
     if result.posterior is None or result.unit_data is None:
         raise FgbiasError("the joint posterior needs the exact sampler's grids of one model (at most 3 free "
                           "parameters per unit, no global parameter per region)")
+    fitted = result.diagnostics.get("global_params")
+    if fitted:
+        raise FgbiasError(joint_refusal([fitted["parameter"]]))
     pixels = np.flatnonzero(np.asarray(mk, dtype=float) > 0.5)
     return build_problem(result.model, result.unit_data, result.posterior, result.geometry, pixels, tau,
                          a_lens=a_lens)

@@ -29,7 +29,7 @@ def run_joint_cli(source: Path, out: Path, case: str | None = None, tau: float =
     from fgbias.atomic import atomic_directory, check_output
     from fgbias.io import provenance, write_json
     from fgbias.likelihood.cli import _write_csv, source_a_lens
-    from fgbias.likelihood.joint import R_STEP, problem_from_separation, run_joint
+    from fgbias.likelihood.joint import R_STEP, joint_refusal, problem_from_separation, run_joint
     from fgbias.likelihood.plot import plot_curve
     from fgbias.observation import read_observation
     from fgbias.separation.cli import resolve_model
@@ -50,6 +50,8 @@ def run_joint_cli(source: Path, out: Path, case: str | None = None, tau: float =
     obs = read_observation(source)
     if model.nside_beta is not None and model.nside_beta != obs.nside:
         raise ConfigError("fgbias joint is built for per-pixel indices (nside_beta = the map's Nside)")
+    if joint_refusal(model.global_params):
+        raise ConfigError(f"fgbias joint: {joint_refusal(model.global_params)}")
 
     # S with the lensing amplitude the CMB was simulated with (1 for data that are no simulation)
     a_lens, a_lens_from = source_a_lens(Path(source))

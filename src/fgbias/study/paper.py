@@ -44,6 +44,7 @@ import numpy as np
 
 from fgbias.config import CASE_ORDER, CaseConfig, get_case, with_overrides
 from fgbias.errors import ConfigError
+from fgbias.likelihood.joint import joint_refusal
 from fgbias.separation.handoff import DEFAULT_HANDOFF, get_handoff
 from fgbias.study.stages import r_curve_dir, r_summary
 from fgbias.study.tasks import Task, canonical_json
@@ -726,9 +727,8 @@ def validate_config(cfg: StudyConfig) -> None:
                                   f"{case.model.nside_beta or cfg.nside}")
             if cfg.sampler != "exact":
                 raise ConfigError(f"case {cid} fits a parameter per region (global_nside): set sampler = \"exact\"")
-            if cfg.joint:
-                raise ConfigError(f"case {cid} fits a parameter per region (global_nside): the joint posterior "
-                                  f"needs one model for the sky")
+        if cfg.joint and case.model.global_params:
+            raise ConfigError(f"case {cid}: {joint_refusal(case.model.global_params)}")
     if cfg.joint:
         if cfg.sampler != "exact":
             raise ConfigError("the joint posterior is built on the exact sampler's grids: set sampler = \"exact\"")
