@@ -199,18 +199,12 @@ def test_a_fitted_sky_wide_parameter_is_refused():
     with pytest.raises(FgbiasError, match="holds the fitted dust_temperature_k at its best value"):
         J.problem_from_separation(fitted)
     assert J.joint_refusal([]) is None
-
-
-def test_a_fitted_sky_wide_parameter_is_refused():
-    """A separation that fitted T_d or a curvature sky-wide holds it fixed in its grids: the chain
-    would ignore its uncertainty, so problem_from_separation refuses it with one line."""
-    from types import SimpleNamespace
-
-    fitted = SimpleNamespace(cmb=SimpleNamespace(mask=np.ones(12, bool)), posterior=object(), unit_data=object(),
-                             diagnostics={"global_params": {"parameter": "dust_temperature_k"}})
-    with pytest.raises(FgbiasError, match="holds the fitted dust_temperature_k at its best value"):
-        J.problem_from_separation(fitted)
-    assert J.joint_refusal([]) is None
+    # fitted per region (no single posterior): the same refusal, not the generic grid message
+    regional = SimpleNamespace(cmb=fitted.cmb, posterior=None, unit_data=None, diagnostics=fitted.diagnostics)
+    with pytest.raises(FgbiasError, match="holds the fitted dust_temperature_k"):
+        J.problem_from_separation(regional)
+    with pytest.raises(FgbiasError, match="exact sampler's grids"):
+        J.problem_from_separation(SimpleNamespace(cmb=fitted.cmb, posterior=None, unit_data=None, diagnostics={}))
 
 
 def _run(argv, capsys):
@@ -239,11 +233,6 @@ def test_joint_command_writes_its_outputs_and_refuses_bad_input(tmp_path, capsys
         code, cap = _run(["joint", sim, "--out", target, *bad], capsys)
         assert code == 2 and what in cap.err and len(cap.err.strip().splitlines()) == 1
         assert not target.exists()
-    # a fitted sky-wide parameter would be held at its best value: refused before the separation
-    target = tmp_path / "fitted"
-    code, cap = _run(["joint", sim, "--case", "Cc", "--out", target], capsys)
-    assert code == 2 and "synchrotron_curvature" in cap.err and len(cap.err.strip().splitlines()) == 1
-    assert not target.exists()
     # a fitted sky-wide parameter would be held at its best value: refused before the separation
     target = tmp_path / "fitted"
     code, cap = _run(["joint", sim, "--case", "Cc", "--out", target], capsys)

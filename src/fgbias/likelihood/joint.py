@@ -73,7 +73,8 @@ import scipy.linalg as sla
 
 from fgbias.errors import FgbiasError
 
-__all__ = ["JointProblem", "UnitGroup", "JointResult", "build_problem", "problem_from_separation", "run_joint", "joint_r_posterior"]
+__all__ = ["JointProblem", "UnitGroup", "JointResult", "build_problem", "problem_from_separation", "run_joint",
+           "joint_r_posterior", "joint_refusal"]
 
 #: r grid of the conditionals: [0, R_MAX] with this step (every kept conditional is checked to be
 #: contained; ``contained`` in the diagnostics says whether it was).
@@ -81,6 +82,9 @@ R_MAX = 1.0
 R_STEP = 5e-4
 #: A conditional is contained when its log density at the grid's end is this far below its peak.
 CONTAINED_DLNL = 10.0
+#: Why an input without one model's exact grids is refused.
+NEEDS_GRIDS = ("the joint posterior needs the exact sampler's grids of one model (at most 3 free "
+               "parameters per unit, no global parameter per region)")
 
 
 @dataclass(frozen=True, eq=False)
@@ -389,8 +393,9 @@ def joint_refusal(global_params) -> str | None:
     """
     if not global_params:
         return None
-    return (f"the joint posterior holds the fitted {', '.join(global_params)} at its best value and would "
-            f"ignore its uncertainty: use the hand-offs (they carry it as covariance modes)")
+    return (f"the joint posterior holds the fitted {', '.join(global_params)} at its best value (per region "
+            f"where fitted per region) and would ignore its uncertainty: use the hand-offs (they carry it as "
+            f"covariance modes)")
 
 
 def build_problem(sm, data, post, geom, pixels: np.ndarray, tau: float = 0.1, lmax: int | None = None,
@@ -400,14 +405,15 @@ def build_problem(sm, data, post, geom, pixels: np.ndarray, tau: float = 0.1, lm
     ``pixels``: the likelihood's unmasked RING pixels (increasing), as in
     :class:`fgbias.likelihood.pixlike.PixelLikelihood`; ``a_lens``: the lensing amplitude of
     ``S_scalar`` (its BB times ``a_lens``, as the simulator and the pixel likelihood use it).
+    It trusts its caller: a model whose sky-wide parameters were fitted and then fixed looks like any
+    other here, so go through :func:`problem_from_separation`, which refuses it (:func:`joint_refusal`).
     """
     from fgbias.likelihood.signal import signal_geometry
     from fgbias.separation import exact as E
     from fgbias.spectra import scalar_tensor
 
     if post is None:
-        raise FgbiasError("the joint posterior needs the exact sampler's grids of one model (at most 3 free "
-                          "parameters per unit, no global parameter per region)")
+        raise FgbiasError(NEEDS_GRIDS)
     npix = geom.npix
     k = pixels.size
     where = np.full(2 * npix, -1, dtype=np.int64)
@@ -446,12 +452,12 @@ def problem_from_separation(result, mask: np.ndarray | None = None, tau: float =
     mk = result.cmb.mask if mask is None else mask
     if mk is None:
         raise FgbiasError("the joint posterior needs a mask (the likelihood's unmasked pixels)")
-    if result.posterior is None or result.unit_data is None:
-        raise FgbiasError("the joint posterior needs the exact sampler's grids of one model (at most 3 free "
-                          "parameters per unit, no global parameter per region)")
+    # before the grid check: a per-region fit has no single posterior, and its refusal says why
     fitted = result.diagnostics.get("global_params")
     if fitted:
         raise FgbiasError(joint_refusal([fitted["parameter"]]))
+    if result.posterior is None or result.unit_data is None:
+        raise FgbiasError(NEEDS_GRIDS)
     pixels = np.flatnonzero(np.asarray(mk, dtype=float) > 0.5)
     return build_problem(result.model, result.unit_data, result.posterior, result.geometry, pixels, tau,
                          a_lens=a_lens)

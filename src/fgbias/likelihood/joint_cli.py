@@ -50,8 +50,9 @@ def run_joint_cli(source: Path, out: Path, case: str | None = None, tau: float =
     obs = read_observation(source)
     if model.nside_beta is not None and model.nside_beta != obs.nside:
         raise ConfigError("fgbias joint is built for per-pixel indices (nside_beta = the map's Nside)")
-    if joint_refusal(model.global_params):
-        raise ConfigError(f"fgbias joint: {joint_refusal(model.global_params)}")
+    refusal = joint_refusal(model.global_params)
+    if refusal:
+        raise ConfigError(f"fgbias joint: {refusal}")
 
     # S with the lensing amplitude the CMB was simulated with (1 for data that are no simulation)
     a_lens, a_lens_from = source_a_lens(Path(source))
