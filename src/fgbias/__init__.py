@@ -12,11 +12,20 @@ healpy (COSMO) polarization convention, maps in micro-Kelvin, the unit (``uK_CMB
 ``uK_RJ``) stated in every file written, frequencies in GHz.
 """
 
-from importlib.metadata import PackageNotFoundError, version
-
-try:
-    __version__ = version("fgbias")
-except PackageNotFoundError:  # running from a source tree that is not installed
-    __version__ = "0.0.0+unknown"
-
 __all__ = ["__version__"]
+
+
+def __getattr__(name: str):
+    # The version on first use, not at import: ``python -m fgbias`` imports this package before
+    # its __main__ can set the signal handlers, and importlib.metadata costs a tenth of a
+    # second there, a tenth in which a Ctrl-C would be a traceback (fgbias.errors).
+    if name == "__version__":
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            value = version("fgbias")
+        except PackageNotFoundError:  # running from a source tree that is not installed
+            value = "0.0.0+unknown"
+        globals()["__version__"] = value
+        return value
+    raise AttributeError(f"module 'fgbias' has no attribute {name!r}")

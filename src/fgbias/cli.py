@@ -18,7 +18,8 @@ from typing import Annotated, Optional
 
 import typer
 
-from fgbias.errors import FgbiasError, Interrupted, install_signal_handlers
+from fgbias.errors import (FgbiasError, Interrupted, install_signal_handlers, interrupt_behind, interrupt_done,
+                           restore_signal_handlers)
 
 app = typer.Typer(
     name="fgbias",
@@ -134,16 +135,6 @@ REPORT_TO = "the fgbias developers (the project's issue tracker)"
 DEBUG_ENV = "FGBIAS_DEBUG"
 
 
-def _restore_signal_handlers(old: dict) -> None:
-    import signal
-
-    for sig, handler in old.items():
-        try:
-            signal.signal(sig, handler)
-        except (ValueError, OSError, TypeError):  # pragma: no cover
-            pass
-
-
 def _signal_name(signum: int) -> str:
     import signal
 
@@ -151,6 +142,14 @@ def _signal_name(signum: int) -> str:
         return signal.Signals(signum).name
     except ValueError:  # pragma: no cover
         return f"signal {signum}"
+
+
+def _report_interrupt(exc: Interrupted) -> int:
+    """The one line of an interrupted run; its exit status (128 + the signal)."""
+    interrupt_done()
+    what = "interrupted" if exc.signum == 2 else "terminated"
+    typer.echo(f"fgbias: {what} by {_signal_name(exc.signum)}; nothing partial was kept", err=True)
+    return 128 + exc.signum
 
 
 def _report_internal_error(exc: BaseException, debug: bool) -> int:
@@ -185,16 +184,19 @@ def main(argv: list[str] | None = None) -> int:
       traceback, status 1; ``--debug`` (anywhere on the command line) or ``FGBIAS_DEBUG=1``
       also prints the traceback.
     """
-    from fgbias import io
-    from fgbias.memory import keep_freed_memory
-    from fgbias.threads import configure_threads
-
     args = [str(a) for a in (sys.argv[1:] if argv is None else argv)]
     debug = "--debug" in args or os.environ.get(DEBUG_ENV, "").strip() not in ("", "0")
     args = [a for a in args if a != "--debug"]
-    io.COMMAND_LINE = ["fgbias", *args]
-    old_handlers = install_signal_handlers()
+    old_handlers: dict = {}
     try:
+        # the handlers first, then every import inside the try: a signal during an import
+        # (python -m fgbias has its handlers from the start) is an interrupt, not a traceback
+        old_handlers = install_signal_handlers()
+        from fgbias import io
+        from fgbias.memory import keep_freed_memory
+        from fgbias.threads import configure_threads
+
+        io.COMMAND_LINE = ["fgbias", *args]
         configure_threads()  # FGBIAS_THREADS (fgbias.threads); a bad value is a user error
         keep_freed_memory()  # glibc keeps freed n x n matrices for reuse (fgbias.memory)
         status = app(args=args, standalone_mode=False)
@@ -202,15 +204,16 @@ def main(argv: list[str] | None = None) -> int:
         typer.echo(f"fgbias: error: {exc}", err=True)
         return exc.exit_code
     except Interrupted as exc:
-        what = "interrupted" if exc.signum == 2 else "terminated"
-        typer.echo(f"fgbias: {what} by {_signal_name(exc.signum)}; nothing partial was kept", err=True)
-        return 128 + exc.signum
+        return _report_interrupt(exc)
     except KeyboardInterrupt:  # a SIGINT delivered before the handler was installed
         typer.echo("fgbias: interrupted by SIGINT; nothing partial was kept", err=True)
         return 130
     except typer.Exit as exc:  # pragma: no cover - typer control flow
         return exc.exit_code
     except Exception as exc:
+        signal_exc = interrupt_behind(exc)
+        if signal_exc is not None:  # a signal Python wrapped (fgbias.errors.interrupt_behind)
+            return _report_interrupt(signal_exc)
         # usage errors of the command-line parser (click, vendored by recent typer releases)
         if "click" in type(exc).__module__ and type(exc).__name__ == "NoArgsIsHelpError":
             typer.echo(exc.format_message(), err=True)  # the help itself, not an error line
@@ -223,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         return _report_internal_error(exc, debug)
     finally:
-        _restore_signal_handlers(old_handlers)
+        restore_signal_handlers(old_handlers)
     # typer returns the status of a command that stopped early (typer.Exit, an interrupt it
     # caught itself); dropping it would turn an interrupted run into a success.
     return status if isinstance(status, int) else 0

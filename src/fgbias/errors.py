@@ -48,16 +48,124 @@ class Interrupted(BaseException):
         self.signum = int(signum)
 
 
+def interrupt_behind(exc: BaseException | None) -> Interrupted | None:
+    """The :class:`Interrupted` that ``exc`` wraps, if any (``exc`` itself included).
+
+    Python can wrap an exception raised at a point it does not expect one: 3.11 turns one
+    raised in a descriptor's ``__set_name__`` (which runs while a class body is created, so
+    during the imports of astropy, matplotlib, ...) into ``RuntimeError("Error calling
+    __set_name__ ...")`` with the signal's exception as its ``__cause__``.  A SIGTERM that
+    lands there is still a SIGTERM, not a bug.  Only the explicit causes are followed: an
+    error raised *while* an interrupt unwound (its ``__context__``: a clean-up that failed)
+    stays an error, since the clean-up may have left something behind.
+    """
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, Interrupted):
+            return exc
+        seen.add(id(exc))
+        exc = exc.__cause__
+    return None
+
+
+#: Seconds after which a signal whose exception did not unwind the stack is raised again.
+REDELIVER_S = 2.0
+
+
+class _Watch:
+    """Makes sure an interrupt ends the run although Python may drop its exception.
+
+    An exception raised by a signal handler is raised wherever the main thread happens to be,
+    and some places drop it: a weakref callback (importlib's module locks, during any import:
+    "Exception ignored in ..."), C code that clears errors (a Cython module's ``__init__``,
+    ``abc.__subclasscheck__``).  The run would go on as if no signal had come.  So each signal
+    also starts a timer; until the command's top level acknowledges the interrupt
+    (:func:`interrupt_done`), the timer raises it again in the main thread every
+    :data:`REDELIVER_S` seconds -- unless an Interrupted is already unwinding there (it is in
+    ``sys.exc_info()`` of every ``finally`` and ``except`` on the way), so that no clean-up is
+    cut short.  Exceptions of ours dropped that way are not printed (:func:`_quiet_unraisable`).
+    """
+
+    def __init__(self) -> None:
+        import threading
+
+        # reentrant: a signal may land while the main thread holds it (arm, done)
+        self.lock = threading.RLock()
+        self.pending: int | None = None
+        self.timer = None
+        self.redelivering = False
+
+    def arm(self, signum: int) -> None:
+        import threading
+
+        with self.lock:
+            self.pending = signum
+            if self.timer is not None:
+                self.timer.cancel()
+            self.timer = threading.Timer(REDELIVER_S, self._redeliver, args=(signum,))
+            self.timer.daemon = True
+            self.timer.start()
+
+    def _redeliver(self, signum: int) -> None:
+        import _thread
+
+        with self.lock:
+            if self.pending is None:
+                return
+            self.redelivering = True
+        # runs the Python-level handler in the main thread; does nothing if ours is gone
+        _thread.interrupt_main(signum)
+
+    def done(self) -> None:
+        with self.lock:
+            self.pending = None
+            self.redelivering = False
+            if self.timer is not None:
+                self.timer.cancel()
+                self.timer = None
+
+
+_WATCH = _Watch()
+
+
+def interrupt_done() -> None:
+    """The command's top level has the interrupt: stop raising it again (:class:`_Watch`)."""
+    _WATCH.done()
+
+
 def _raise_interrupted(signum, _frame) -> None:
+    import sys
+
+    if _WATCH.redelivering:
+        _WATCH.redelivering = False
+        if _WATCH.pending is None:  # acknowledged in the meantime
+            return
+        if interrupt_behind(sys.exc_info()[1]) is not None:  # unwinding: let the clean-up finish
+            _WATCH.arm(signum)
+            return
+    _WATCH.arm(signum)
     raise Interrupted(signum)
 
 
-def install_signal_handlers() -> dict:
-    """Make SIGINT and SIGTERM raise :class:`Interrupted`; returns the previous handlers.
+def _quiet_unraisable(previous):
+    """A ``sys.unraisablehook`` that drops our own Interrupted (it is raised again: _Watch)."""
 
-    Only the main thread may set handlers; elsewhere this does nothing.
+    def hook(unraisable) -> None:
+        if interrupt_behind(unraisable.exc_value) is None:
+            previous(unraisable)
+
+    hook.previous = previous
+    return hook
+
+
+def install_signal_handlers() -> dict:
+    """Make SIGINT and SIGTERM raise :class:`Interrupted`; returns what it replaced.
+
+    Only the main thread may set handlers; elsewhere this does nothing.  Give the result to
+    :func:`restore_signal_handlers` when the command ends.
     """
     import signal
+    import sys
     import threading
 
     old: dict = {}
@@ -68,4 +176,22 @@ def install_signal_handlers() -> dict:
             old[sig] = signal.signal(sig, _raise_interrupted)
         except (ValueError, OSError):  # pragma: no cover - exotic embedding
             pass
+    old["unraisablehook"] = sys.unraisablehook
+    sys.unraisablehook = _quiet_unraisable(sys.unraisablehook)
     return old
+
+
+def restore_signal_handlers(old: dict) -> None:
+    """Undo :func:`install_signal_handlers` (and stop any re-raising of an interrupt)."""
+    import signal
+    import sys
+
+    interrupt_done()
+    for key, handler in old.items():
+        if key == "unraisablehook":
+            sys.unraisablehook = handler
+            continue
+        try:
+            signal.signal(key, handler)
+        except (ValueError, OSError, TypeError):  # pragma: no cover
+            pass

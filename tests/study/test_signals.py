@@ -93,14 +93,18 @@ def sim4(tmp_path_factory) -> Path:
     return out
 
 
+@pytest.mark.parametrize("cpu_s", [1.5, 5.0])
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_separate_interrupted(sig, sim4, tmp_path):
+def test_separate_interrupted(sig, cpu_s, sim4, tmp_path):
     outs = tmp_path / "outs"
     outs.mkdir()
-    # a Gibbs run of minutes: the signal comes while it computes
+    # a Gibbs run of minutes.  After 1.5 s of CPU the command is (on most machines) still
+    # importing healpy, astropy and matplotlib, where Python 3.11 wraps the signal's exception
+    # in a RuntimeError when it lands in a class body (CI failed on that once, status 1); after
+    # 5 s it is sampling.
     proc, err = _start(["separate", sim4, "--out", outs / "SEP", "--sampler", "gibbs", "--samples", "500000",
                         "--chains", "1"])
-    _wait_for(lambda: _busy(proc, 1.5), 60, "the separation to start")
+    _wait_for(lambda: _busy(proc, cpu_s), 60, "the separation to start")
     assert proc.poll() is None
     proc.send_signal(sig)
     assert proc.wait(30) == _expected_status(sig)
@@ -108,6 +112,140 @@ def test_separate_interrupted(sig, sim4, tmp_path):
     assert text.strip().count("\n") == 0, text  # exactly one line
     _check_message(text, sig)
     assert list(outs.iterdir()) == []  # no output, no hidden temporary
+
+
+class _SignalOnSetName:
+    """A descriptor that receives ``sig`` while its owner class is being created."""
+
+    def __init__(self, sig: int) -> None:
+        self.sig = sig
+
+    def __set_name__(self, owner, name) -> None:
+        signal.raise_signal(self.sig)  # main()'s handler raises Interrupted here
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signal_inside_a_class_body_is_an_interrupt(sig, tmp_path, capsys, monkeypatch):
+    """The CI failure of stop 31, made deterministic: the signal lands in ``__set_name__``.
+
+    Python 3.11 reports it as ``RuntimeError("Error calling __set_name__ ...")`` caused by our
+    Interrupted; a wrapper made by hand is checked too, so that the test bites on any Python.
+    It must be the interrupt's one line and status, not an internal error with a crash file.
+    """
+    import tempfile
+
+    import fgbias.config
+    from fgbias.errors import Interrupted
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where a crash file would go
+
+    def class_body(*a, **k):
+        type("Frame", (), {"equinox": _SignalOnSetName(sig)})
+        raise AssertionError("the signal did not arrive")
+
+    def wrapped(*a, **k):
+        try:
+            raise Interrupted(sig)
+        except Interrupted as exc:
+            raise RuntimeError("a library's wrapper") from exc
+
+    for broken in (class_body, wrapped):
+        monkeypatch.setattr(fgbias.config, "get_case", broken)
+        code = main(["simulate", "--test", "1", "--out", str(tmp_path / "D")])
+        err = capsys.readouterr().err
+        assert code == _expected_status(sig), err
+        assert err.strip().count("\n") == 0, err
+        _check_message(err, sig)
+        assert not (tmp_path / "D").exists()
+        assert not [p for p in tmp_path.iterdir() if p.name.startswith("fgbias-crash-")]
+
+
+class _SignalInDel:
+    """An object whose finalizer receives ``sig``: Python drops an exception raised there,
+    as it does in importlib's module-lock callbacks during an import ("Exception ignored")."""
+
+    def __init__(self, sig: int) -> None:
+        self.sig = sig
+
+    def __del__(self) -> None:
+        signal.raise_signal(self.sig)
+
+
+@pytest.fixture
+def quick_redelivery(monkeypatch):
+    """Re-raise a dropped interrupt after 0.2 s (2 s in use), and record what reaches the
+    interpreter's unraisable hook (our dropped Interrupted must not)."""
+    import fgbias.errors
+
+    monkeypatch.setattr(fgbias.errors, "REDELIVER_S", 0.2)
+    seen: list = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda u: seen.append(u.exc_value))
+    return seen
+
+
+def _sleep_until_interrupted(limit_s: float) -> None:
+    deadline = time.monotonic() + limit_s
+    while time.monotonic() < deadline:
+        time.sleep(0.01)
+    raise AssertionError(f"no interrupt within {limit_s} s")
+
+
+def test_a_dropped_interrupt_is_raised_again(quick_redelivery):
+    from fgbias.errors import Interrupted, install_signal_handlers, restore_signal_handlers
+
+    old = install_signal_handlers()
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(Interrupted) as info:
+            obj = _SignalInDel(signal.SIGTERM)
+            del obj  # the handler's exception is dropped here ...
+            _sleep_until_interrupted(10.0)  # ... and raised again by the watch
+        assert info.value.signum == signal.SIGTERM
+        assert 0.15 < time.monotonic() - t0 < 5.0
+    finally:
+        restore_signal_handlers(old)
+    assert quick_redelivery == []  # silent: the dropped one is not printed
+
+
+def test_the_watch_lets_a_clean_up_finish(quick_redelivery):
+    """While an Interrupted unwinds (a slow ``finally``), it is not raised again."""
+    from fgbias.errors import Interrupted, install_signal_handlers, interrupt_done, restore_signal_handlers
+
+    old = install_signal_handlers()
+    steps: list[str] = []
+    try:
+        with pytest.raises(Interrupted):
+            try:
+                signal.raise_signal(signal.SIGTERM)
+            finally:
+                time.sleep(1.0)  # five re-deliveries' worth
+                steps.append("clean-up done")
+        interrupt_done()
+        time.sleep(0.5)  # acknowledged: nothing more comes
+    finally:
+        restore_signal_handlers(old)
+    assert steps == ["clean-up done"]
+
+
+def test_main_ends_on_a_dropped_interrupt(quick_redelivery, tmp_path, capsys, monkeypatch):
+    """A command whose signal was dropped still ends in the interrupt's one line and status."""
+    import fgbias.config
+
+    def drops_the_signal(*a, **k):
+        obj = _SignalInDel(signal.SIGTERM)
+        del obj
+        _sleep_until_interrupted(20.0)
+
+    monkeypatch.setattr(fgbias.config, "get_case", drops_the_signal)
+    t0 = time.monotonic()
+    code = main(["simulate", "--test", "1", "--out", str(tmp_path / "D")])
+    err = capsys.readouterr().err
+    assert code == _expected_status(signal.SIGTERM), err
+    assert time.monotonic() - t0 < 15.0
+    assert err.strip().count("\n") == 0, err
+    _check_message(err, signal.SIGTERM)
+    assert not (tmp_path / "D").exists()
+    assert quick_redelivery == []
 
 
 @pytest.fixture(scope="module")
