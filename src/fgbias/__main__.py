@@ -22,12 +22,16 @@ def _interrupt_status(exc: BaseException) -> "int | None":
     return 128 + signum
 
 
-if __name__ == "__main__":  # not in a worker process that re-imports this module as __mp_main__
-    # The handlers before the (slow) imports of the command: a Ctrl-C or SIGTERM during
-    # start-up also ends in one line and status 128 + signal, not a traceback -- also where
-    # Python wrapped the signal's exception in another (a RuntimeError from __set_name__:
-    # fgbias.errors.interrupt_behind), and in the few statements of fgbias.cli.main outside
-    # its own handler.
+def run() -> None:
+    """The ``fgbias`` command (console script) and ``python -m fgbias``.
+
+    The handlers come before the (slow) imports of the command: a Ctrl-C or SIGTERM during
+    start-up also ends in one line and status 128 + signal, not a traceback -- also where Python
+    wrapped the signal's exception in another (a RuntimeError from __set_name__:
+    fgbias.errors.interrupt_behind), and in the few statements of fgbias.cli.main outside its
+    own handler.  This module imports nothing heavy, so the console script starts here rather
+    than at fgbias.cli (whose typer import would come before any handler).
+    """
     try:
         from fgbias.errors import install_signal_handlers
 
@@ -40,3 +44,7 @@ if __name__ == "__main__":  # not in a worker process that re-imports this modul
         if status is None:
             raise
     sys.exit(status)
+
+
+if __name__ == "__main__":  # not in a worker process that re-imports this module as __mp_main__
+    run()
