@@ -7,19 +7,12 @@ def _interrupt_status(exc: BaseException) -> "int | None":
     """128 + the signal if ``exc`` is (or wraps) an interrupt, after its one line; else None."""
     import signal
 
-    if isinstance(exc, KeyboardInterrupt):  # a SIGINT before our handler was set
-        signum = int(signal.SIGINT)
-    else:
-        from fgbias.errors import interrupt_behind, interrupt_done
+    from fgbias.errors import interrupt_behind, report_interrupt
 
-        signal_exc = interrupt_behind(exc)
-        if signal_exc is None:
-            return None
-        interrupt_done()
-        signum = signal_exc.signum
-    what = "interrupted" if signum == signal.SIGINT else "terminated"
-    sys.stderr.write(f"fgbias: {what} by {signal.Signals(signum).name}; nothing partial was kept\n")
-    return 128 + signum
+    if isinstance(exc, KeyboardInterrupt):  # a SIGINT before our handler was set
+        return report_interrupt(int(signal.SIGINT))
+    signal_exc = interrupt_behind(exc)
+    return None if signal_exc is None else report_interrupt(signal_exc.signum)
 
 
 def run() -> None:

@@ -18,10 +18,26 @@ from typing import Annotated, Optional
 
 import typer
 
-from fgbias.errors import (FgbiasError, Interrupted, install_signal_handlers, interrupt_behind, interrupt_done,
+from fgbias.errors import (FgbiasError, Interrupted, install_signal_handlers, interrupt_behind, report_interrupt,
                            restore_signal_handlers)
 
+class _Commands(typer.core.TyperGroup):
+    """The command group; a KeyboardInterrupt inside a command is our interrupt.
+
+    Our handler makes SIGINT raise :class:`Interrupted`, but a library may have put Python's own
+    handler back (or raise KeyboardInterrupt itself); typer would turn that into a silent
+    status 130.  Converted here, it gets the interrupt's one line like any other.
+    """
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except KeyboardInterrupt as exc:
+            raise Interrupted(2) from exc  # 2: SIGINT
+
+
 app = typer.Typer(
+    cls=_Commands,
     name="fgbias",
     help="Bias on r and tau from mis-modelled polarized Galactic foregrounds "
     "(Armitage-Caplan et al. 2012): simulate, separate, likelihood, and the paper's study. "
@@ -135,23 +151,6 @@ REPORT_TO = "the fgbias developers (the project's issue tracker)"
 DEBUG_ENV = "FGBIAS_DEBUG"
 
 
-def _signal_name(signum: int) -> str:
-    import signal
-
-    try:
-        return signal.Signals(signum).name
-    except ValueError:  # pragma: no cover
-        return f"signal {signum}"
-
-
-def _report_interrupt(exc: Interrupted) -> int:
-    """The one line of an interrupted run; its exit status (128 + the signal)."""
-    interrupt_done()
-    what = "interrupted" if exc.signum == 2 else "terminated"
-    typer.echo(f"fgbias: {what} by {_signal_name(exc.signum)}; nothing partial was kept", err=True)
-    return 128 + exc.signum
-
-
 def _report_internal_error(exc: BaseException, debug: bool) -> int:
     """The last resort: one line naming the bug and where to report it (traceback on --debug)."""
     import tempfile
@@ -204,16 +203,15 @@ def main(argv: list[str] | None = None) -> int:
         typer.echo(f"fgbias: error: {exc}", err=True)
         return exc.exit_code
     except Interrupted as exc:
-        return _report_interrupt(exc)
+        return report_interrupt(exc.signum)
     except KeyboardInterrupt:  # a SIGINT delivered before the handler was installed
-        typer.echo("fgbias: interrupted by SIGINT; nothing partial was kept", err=True)
-        return 130
+        return report_interrupt(2)
     except typer.Exit as exc:  # pragma: no cover - typer control flow
         return exc.exit_code
     except Exception as exc:
         signal_exc = interrupt_behind(exc)
         if signal_exc is not None:  # a signal Python wrapped (fgbias.errors.interrupt_behind)
-            return _report_interrupt(signal_exc)
+            return report_interrupt(signal_exc.signum)
         # usage errors of the command-line parser (click, vendored by recent typer releases)
         if "click" in type(exc).__module__ and type(exc).__name__ == "NoArgsIsHelpError":
             typer.echo(exc.format_message(), err=True)  # the help itself, not an error line

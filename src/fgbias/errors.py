@@ -133,6 +133,27 @@ def interrupt_done() -> None:
     _WATCH.done()
 
 
+def report_interrupt(signum: int) -> int:
+    """Write the one line of an interrupted command to stderr; its exit status, 128 + ``signum``.
+
+    The single place that words it, for :func:`fgbias.cli.main` and ``python -m fgbias`` (which
+    may report before the command-line module could be imported).  Also acknowledges the
+    interrupt (:func:`interrupt_done`), so it is not raised again.
+    """
+    import signal
+    import sys
+
+    interrupt_done()
+    what = "interrupted" if signum == signal.SIGINT else "terminated"
+    try:
+        name = signal.Signals(signum).name
+    except ValueError:  # not a signal this platform names
+        name = f"signal {signum}"
+    sys.stderr.write(f"fgbias: {what} by {name}; nothing partial was kept\n")
+    sys.stderr.flush()
+    return 128 + int(signum)
+
+
 def _raise_interrupted(signum, _frame) -> None:
     import sys
 

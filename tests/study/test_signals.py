@@ -160,6 +160,47 @@ def test_signal_inside_a_class_body_is_an_interrupt(sig, tmp_path, capsys, monke
         assert not [p for p in tmp_path.iterdir() if p.name.startswith("fgbias-crash-")]
 
 
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_every_route_of_an_interrupt_ends_in_the_same_line(sig, tmp_path, capsys, monkeypatch):
+    """The interrupt reaches the top level as our Interrupted, wrapped in another exception, or
+    (SIGINT before the handler) as a KeyboardInterrupt, through fgbias.cli.main or through
+    ``python -m fgbias`` (fgbias.__main__).  Each route gives the same one line and 128 + signal:
+    one function words it (fgbias.errors.report_interrupt)."""
+    import fgbias.__main__ as entry
+    import fgbias.config
+    from fgbias.errors import Interrupted
+
+    def interrupted(*a, **k):
+        raise Interrupted(sig)
+
+    def wrapped(*a, **k):
+        try:
+            raise Interrupted(sig)
+        except Interrupted as exc:
+            raise RuntimeError("a library's wrapper") from exc
+
+    def keyboard(*a, **k):
+        raise KeyboardInterrupt
+
+    lines = []
+    for broken in (interrupted, wrapped) + ((keyboard,) if sig == signal.SIGINT else ()):
+        monkeypatch.setattr(fgbias.config, "get_case", broken)
+        assert main(["simulate", "--test", "1", "--out", str(tmp_path / "D")]) == _expected_status(sig)
+        lines.append(capsys.readouterr().err)
+        try:
+            broken()
+        except BaseException as exc:  # the handler of python -m fgbias, before fgbias.cli exists
+            assert entry._interrupt_status(exc) == _expected_status(sig)
+        lines.append(capsys.readouterr().err)
+    assert entry._interrupt_status(ValueError("a bug")) is None  # a bug is not an interrupt
+    assert capsys.readouterr().err == ""
+    for err in lines:
+        assert err.strip().count("\n") == 0, err
+        _check_message(err, sig)
+    assert len(set(lines)) == 1, lines
+    assert not (tmp_path / "D").exists()
+
+
 class _SignalInDel:
     """An object whose finalizer receives ``sig``: Python drops an exception raised there,
     as it does in importlib's module-lock callbacks during an import ("Exception ignored")."""
