@@ -9,6 +9,9 @@ in fgbias: one line naming where to report it (the traceback with ``--debug``).
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+
 
 class FgbiasError(Exception):
     """A problem with user input; the message names the problem and the offending value."""
@@ -133,6 +136,40 @@ def interrupt_done() -> None:
     _WATCH.done()
 
 
+class _Deferral:
+    """The state of :func:`interrupts_deferred` (the main thread's; handlers run there)."""
+
+    depth = 0
+    pending: int | None = None
+
+
+_DEFER = _Deferral()
+
+
+@contextlib.contextmanager
+def interrupts_deferred() -> Iterator[None]:
+    """Hold back the :class:`Interrupted` of a signal that arrives inside, and raise it at the end.
+
+    For a few statements that must not be cut in the middle: a process pool spawning a worker
+    inside ``submit`` writes the worker's start-up data into a pipe, and an exception raised
+    between the spawn and that write leaves the new worker reading an empty pipe (it prints a
+    traceback of its own after the one line of the interrupt).  Blocking the signals with
+    ``pthread_sigmask`` in the main thread is not enough: the kernel then hands a
+    process-directed signal to any other thread (a BLAS worker, a pool's manager), and Python
+    runs the handler in the main thread all the same.  Our handler
+    (:func:`install_signal_handlers`) checks this flag instead, whichever thread took the
+    signal.  Under other handlers (an API user's) this does nothing.
+    """
+    _DEFER.depth += 1
+    try:
+        yield
+    finally:
+        _DEFER.depth -= 1
+        if _DEFER.depth == 0 and _DEFER.pending is not None:
+            signum, _DEFER.pending = _DEFER.pending, None
+            raise Interrupted(signum)
+
+
 def report_interrupt(signum: int) -> int:
     """Write the one line of an interrupted command to stderr; its exit status, 128 + ``signum``.
 
@@ -165,6 +202,9 @@ def _raise_interrupted(signum, _frame) -> None:
             _WATCH.arm(signum)
             return
     _WATCH.arm(signum)
+    if _DEFER.depth:  # inside interrupts_deferred(): raised when it ends
+        _DEFER.pending = signum
+        return
     raise Interrupted(signum)
 
 

@@ -201,6 +201,40 @@ def test_every_route_of_an_interrupt_ends_in_the_same_line(sig, tmp_path, capsys
     assert not (tmp_path / "D").exists()
 
 
+def test_an_interrupt_waits_for_the_end_of_a_submit():
+    """The CI-sized guard of a flake seen under load: SIGTERM while the process pool spawned a
+    worker inside submit left that worker reading an empty pipe (an EOFError traceback after
+    the one line).  The signal mask of the main thread alone does not hold the interrupt back:
+    the kernel gives the signal to another thread, and Python still runs the handler in the
+    main thread.  Here another thread takes it; the Interrupted must come after the block."""
+    from fgbias.errors import Interrupted, install_signal_handlers, restore_signal_handlers
+    from fgbias.study.executors import _signals_deferred
+
+    go = threading.Event()
+
+    def sender() -> None:  # started before the block: its signal mask is not blocked
+        go.wait(10)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    old = install_signal_handlers()
+    t = threading.Thread(target=sender, daemon=True)
+    t.start()
+    reached_the_end = False
+    try:
+        with pytest.raises(Interrupted) as info:
+            with _signals_deferred():
+                go.set()
+                t.join(10)
+                deadline = time.monotonic() + 0.5  # Python bytecode: the handler would run here
+                while time.monotonic() < deadline:
+                    pass
+                reached_the_end = True
+        assert info.value.signum == signal.SIGTERM
+    finally:
+        restore_signal_handlers(old)
+    assert reached_the_end
+
+
 class _SignalInDel:
     """An object whose finalizer receives ``sig``: Python drops an exception raised there,
     as it does in importlib's module-lock callbacks during an import ("Exception ignored")."""

@@ -323,21 +323,27 @@ def _signals_deferred() -> Iterator[None]:
 
     A process pool spawns its workers inside ``submit``; an interrupt raised half-way through
     a spawn closes the pipe the new worker is reading its start-up data from, and that worker
-    prints a traceback of its own after the driver's one line.  Blocking the two signals for
-    the few milliseconds of a submit moves the interrupt to just after it.
+    prints a traceback of its own after the driver's one line.  Our handler defers the
+    interrupt to the end of the submit (fgbias.errors.interrupts_deferred: whichever thread
+    the kernel gave the signal to); the signal mask, blocked in the main thread for the few
+    milliseconds of a submit, also holds back Python's own SIGINT handler where ours is not
+    installed (an API caller), as far as the kernel delivers to the main thread.
     """
     import signal
 
+    from fgbias.errors import interrupts_deferred
+
     sigs = {signal.SIGINT, signal.SIGTERM}
-    try:
-        old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
-    except (AttributeError, OSError, ValueError):  # pragma: no cover - no POSIX signal masks
-        yield
-        return
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+    with interrupts_deferred():
+        try:
+            old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+        except (AttributeError, OSError, ValueError):  # pragma: no cover - no POSIX signal masks
+            yield
+            return
+        try:
+            yield
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def _forget_wakeup(pool: cf.ProcessPoolExecutor) -> None:
