@@ -29,11 +29,17 @@ class _Commands(typer.core.TyperGroup):
     status 130.  Converted here, it gets the interrupt's one line like any other.
     """
 
-    def invoke(self, ctx):
+    def make_context(self, *args, **kwargs):  # the top level's options and eager callbacks
+        try:
+            return super().make_context(*args, **kwargs)
+        except KeyboardInterrupt as exc:
+            raise Interrupted(2) from exc  # 2: SIGINT
+
+    def invoke(self, ctx):  # the command itself (and its own options)
         try:
             return super().invoke(ctx)
         except KeyboardInterrupt as exc:
-            raise Interrupted(2) from exc  # 2: SIGINT
+            raise Interrupted(2) from exc
 
 
 app = typer.Typer(

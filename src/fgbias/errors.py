@@ -132,8 +132,10 @@ _WATCH = _Watch()
 
 
 def interrupt_done() -> None:
-    """The command's top level has the interrupt: stop raising it again (:class:`_Watch`)."""
+    """The command's top level has the interrupt: stop raising it again (:class:`_Watch`), and
+    forget one still held back (:func:`interrupts_deferred`)."""
     _WATCH.done()
+    _DEFER.pending = None
 
 
 class _Deferral:
@@ -158,8 +160,15 @@ def interrupts_deferred() -> Iterator[None]:
     process-directed signal to any other thread (a BLAS worker, a pool's manager), and Python
     runs the handler in the main thread all the same.  Our handler
     (:func:`install_signal_handlers`) checks this flag instead, whichever thread took the
-    signal.  Under other handlers (an API user's) this does nothing.
+    signal.  Under other handlers (an API user's) this does nothing, and outside the main
+    thread too (the handler runs there: an interrupt held back for another thread would be
+    raised in that thread, not where the command runs).
     """
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
     _DEFER.depth += 1
     try:
         yield
@@ -186,8 +195,12 @@ def report_interrupt(signum: int) -> int:
         name = signal.Signals(signum).name
     except ValueError:  # not a signal this platform names
         name = f"signal {signum}"
-    sys.stderr.write(f"fgbias: {what} by {name}; nothing partial was kept\n")
-    sys.stderr.flush()
+    if sys.stderr is not None:  # None where the command runs with its stderr closed
+        try:
+            sys.stderr.write(f"fgbias: {what} by {name}; nothing partial was kept\n")
+            sys.stderr.flush()
+        except (OSError, ValueError):  # a closed or broken stderr: the status still says it
+            pass
     return 128 + int(signum)
 
 
@@ -205,6 +218,9 @@ def _raise_interrupted(signum, _frame) -> None:
     if _DEFER.depth:  # inside interrupts_deferred(): raised when it ends
         _DEFER.pending = signum
         return
+    # raised now: one still held back (the handler ran between the end of a deferral and its
+    # check) must not come again at the next deferral's end
+    _DEFER.pending = None
     raise Interrupted(signum)
 
 

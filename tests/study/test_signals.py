@@ -206,7 +206,9 @@ def test_an_interrupt_waits_for_the_end_of_a_submit():
     worker inside submit left that worker reading an empty pipe (an EOFError traceback after
     the one line).  The signal mask of the main thread alone does not hold the interrupt back:
     the kernel gives the signal to another thread, and Python still runs the handler in the
-    main thread.  Here another thread takes it; the Interrupted must come after the block."""
+    main thread.  Checked twice: the handler called where Python calls it (deterministic), and
+    a real signal that another thread takes; the Interrupted must come after the block."""
+    import fgbias.errors as errors
     from fgbias.errors import Interrupted, install_signal_handlers, restore_signal_handlers
     from fgbias.study.executors import _signals_deferred
 
@@ -219,20 +221,70 @@ def test_an_interrupt_waits_for_the_end_of_a_submit():
     old = install_signal_handlers()
     t = threading.Thread(target=sender, daemon=True)
     t.start()
-    reached_the_end = False
+    reached = []
     try:
+        with pytest.raises(Interrupted) as info:
+            with _signals_deferred():
+                signal.getsignal(signal.SIGTERM)(signal.SIGTERM, None)  # what CPython does
+                reached.append("handler")
+        assert info.value.signum == signal.SIGTERM and reached == ["handler"]
         with pytest.raises(Interrupted) as info:
             with _signals_deferred():
                 go.set()
                 t.join(10)
-                deadline = time.monotonic() + 0.5  # Python bytecode: the handler would run here
-                while time.monotonic() < deadline:
+                # Python bytecode: the handler runs here, in the main thread, once the thread
+                # the kernel chose has taken the signal; wait until it has
+                deadline = time.monotonic() + 20.0
+                while getattr(errors, "_DEFER").pending is None and time.monotonic() < deadline:
                     pass
-                reached_the_end = True
-        assert info.value.signum == signal.SIGTERM
+                reached.append("signal")
+        assert info.value.signum == signal.SIGTERM and reached == ["handler", "signal"]
     finally:
         restore_signal_handlers(old)
-    assert reached_the_end
+
+
+def test_a_deferral_keeps_no_stale_interrupt():
+    """A handler that runs between a deferral's end and its check raises at once; the signal it
+    leaves behind must not come again at the next deferral (a run would stop for nothing).
+    Outside the main thread nothing is deferred: the handler raises in the main thread."""
+    import fgbias.errors as errors
+    from fgbias.errors import Interrupted, install_signal_handlers, interrupts_deferred, restore_signal_handlers
+
+    old = install_signal_handlers()
+    try:
+        errors._DEFER.pending = signal.SIGINT  # held back, its deferral just ended
+        with pytest.raises(Interrupted):
+            signal.getsignal(signal.SIGTERM)(signal.SIGTERM, None)
+        errors.interrupt_done()
+        with interrupts_deferred():
+            pass  # must not raise
+        inside, release = threading.Event(), threading.Event()
+
+        def submitter() -> None:
+            with interrupts_deferred():
+                inside.set()
+                release.wait(10)
+
+        t = threading.Thread(target=submitter, daemon=True)
+        t.start()
+        assert inside.wait(10)
+        try:
+            with pytest.raises(Interrupted):  # raised here, not held for the other thread
+                signal.getsignal(signal.SIGTERM)(signal.SIGTERM, None)
+        finally:
+            release.set()
+            t.join(10)
+        assert errors._DEFER.depth == 0 and errors._DEFER.pending is None
+    finally:
+        restore_signal_handlers(old)
+
+
+def test_the_interrupt_line_without_a_stderr(monkeypatch):
+    """With stderr closed (``2>&-``: sys.stderr is None) the status still comes back."""
+    from fgbias.errors import report_interrupt
+
+    monkeypatch.setattr(sys, "stderr", None)
+    assert report_interrupt(signal.SIGTERM) == 128 + signal.SIGTERM
 
 
 class _SignalInDel:
