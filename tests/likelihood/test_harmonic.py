@@ -102,3 +102,29 @@ def test_harmonic_fisher_scales_with_the_sky_fraction_and_refuses_bad_input() ->
         harmonic_r_shift(np.zeros((3, NPIX)), SIG2, np.ones(NPIX), 0.001, n_real=2)
     with pytest.raises(FgbiasError, match="n_real"):
         harmonic_r_shift(np.zeros((2, NPIX)), SIG2, np.ones(NPIX), 0.001, n_real=0)
+
+
+def test_harmonic_fisher_by_multipole_range() -> None:
+    """``lmax`` counts the multipoles 2..lmax: each added multipole adds the textbook term
+    nu_l (w_l^2 C^t_l / C_l)^2 per spectrum, computed here from the spectra themselves."""
+    r, fsky, nside = 0.001, 0.7, 16
+    full = harmonic_fisher(nside, fsky, SIG2, r)
+    assert harmonic_fisher(nside, fsky, SIG2, r, lmax=3 * nside - 1)["fisher"] == full["fisher"]
+    scalar, tensor = scalar_tensor(0.1, interpolate=True)
+    w2 = pixel_window(nside, 3 * nside - 1)[1] ** 2
+    noise_l = SIG2 * 4 * math.pi / (12 * nside**2)
+    previous = harmonic_fisher(nside, fsky, SIG2, r, lmax=2)["fisher"]
+    for lmax in (3, 10, 23, 24, 47):
+        f = harmonic_fisher(nside, fsky, SIG2, r, lmax=lmax)
+        ell = np.arange(2, lmax + 1)
+        ref = 0.0
+        for x in ("ee", "bb"):
+            t = w2[ell] * np.asarray(getattr(tensor, x))[ell]
+            c = w2[ell] * (np.asarray(getattr(scalar, x))[ell] + r * np.asarray(getattr(tensor, x))[ell]) + noise_l
+            ref += float(np.sum(fsky * (2 * ell + 1) / 2 * (t / c) ** 2))
+        assert f["fisher"] == pytest.approx(ref, rel=1e-10)
+        assert f["lmax"] == lmax and f["fisher"] > previous
+        previous = f["fisher"]
+    for bad in (1, 48, 10.5):
+        with pytest.raises(FgbiasError, match="lmax"):
+            harmonic_fisher(nside, fsky, SIG2, r, lmax=bad)

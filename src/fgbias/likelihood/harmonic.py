@@ -49,12 +49,17 @@ from fgbias.spectra import pixel_window, scalar_tensor
 __all__ = ["harmonic_fisher", "harmonic_r_shift"]
 
 
-def _lrange(nside: int) -> np.ndarray:
-    return np.arange(2, 3 * nside)
+def _lrange(nside: int, lmax: int | None = None) -> np.ndarray:
+    top = 3 * nside - 1
+    if lmax is None:
+        lmax = top
+    if not (isinstance(lmax, (int, np.integer)) and 2 <= lmax <= top):
+        raise FgbiasError(f"lmax must be an integer from 2 to 3 Nside - 1 = {top}, got {lmax!r}")
+    return np.arange(2, int(lmax) + 1)
 
 
 def harmonic_fisher(nside: int, f_sky: float, noise_var: float, r: float, tau: float = 0.1,
-                    a_lens: float = 1.0) -> dict:
+                    a_lens: float = 1.0, lmax: int | None = None) -> dict:
     """The f_sky Fisher information of r from EE and BB (module docstring).
 
     Parameters
@@ -66,6 +71,10 @@ def harmonic_fisher(nside: int, f_sky: float, noise_var: float, r: float, tau: f
         Mean white-noise variance per Q or U pixel, uK_CMB^2.
     r, tau, a_lens : float
         The fiducial model of the spectra.
+    lmax : int, optional
+        The highest multipole counted (default ``3 Nside - 1``, the pixel likelihood's band
+        limit): the information of a lower resolution's range from the same noise level, to
+        tell what a wider multipole range changes (docs/future_study.md, the Fuskeland section).
 
     Returns
     -------
@@ -78,7 +87,7 @@ def harmonic_fisher(nside: int, f_sky: float, noise_var: float, r: float, tau: f
         raise FgbiasError(f"f_sky must be in (0, 1], got {f_sky}")
     if not (math.isfinite(noise_var) and noise_var >= 0):
         raise FgbiasError(f"the noise variance must be finite and >= 0, got {noise_var}")
-    ell = _lrange(nside)
+    ell = _lrange(nside, lmax)
     scalar, tensor = scalar_tensor(tau, interpolate=True, a_lens=a_lens)
     w2 = pixel_window(nside, int(ell[-1]))[1][ell] ** 2
     noise_l = noise_var * 4.0 * math.pi / (12 * nside**2)
