@@ -21,6 +21,7 @@ import typer
 from fgbias.errors import (FgbiasError, Interrupted, install_signal_handlers, interrupt_behind, report_interrupt,
                            restore_signal_handlers)
 
+
 class _Commands(typer.core.TyperGroup):
     """The command group; a KeyboardInterrupt inside a command is our interrupt.
 
